@@ -1,0 +1,333 @@
+"""The budgeted hybrid-action maze of paper Sec. IV-A as a pure-JAX env.
+
+Action (a_d, a_c): a_d int32 in {0 NoOp, 1 Penetration, 2 Boost}; a_c float32[2] heading in [-1, 1]^2
+(clipped), discretized to the nearest cardinal direction (`dynamics.heading_to_direction`). One grid
+move per step; Boost makes two sub-moves; Penetration lets sub-moves enter wall cells. Rules that the
+paper leaves open are written where they are implemented and collected in the README.
+"""
+
+from __future__ import annotations
+
+import gymnasium
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from envs_jax.core import Environment
+from envs_jax.maze import dynamics, planner, tables
+from envs_jax.maze.types import BOOST, NOOP, NUM_OPTIONS, PENETRATION, EnvParams, EnvState
+
+VECTOR_FEATURES = (
+    "waypoint_dx",  # active waypoint minus agent, in heading axes (+x = col + 1, +y = row - 1)
+    "waypoint_dy",
+    "goal_dx",  # goal minus agent in heading axes, divided by the larger map side
+    "goal_dy",
+    "penetration_budget",  # uses left / option_budget
+    "boost_budget",
+    "penetration_active",  # 1 while active
+    "boost_active",
+    "penetration_remaining",  # active steps left / option_duration
+    "boost_remaining",
+    "step_fraction",  # time / horizon
+    "inside_wall",  # 1 while Penetration has the agent inside a wall cell
+)
+
+
+class MazeEnv(Environment):
+    """Static shape of a maze family; episodes are described by `EnvParams` and `EnvState`.
+
+    Args:
+      height, width: map size (every layout of one params must have it).
+      num_background_agents: N agents moving under POGEMA's `soft` rule (Hard: 8).
+      obs_radius: r; the local observation is (2, 2r + 1, 2r + 1).
+      path_length: planned-path cells drawn into the observation (default 4r).
+      planner_sweeps: Bellman-Ford sweeps of the cost-aware planner (default 2(2r + 1) with
+        background agents, 0 without: the static BFS field is then exact).
+    """
+
+    def __init__(
+        self,
+        height: int,
+        width: int,
+        num_background_agents: int = 0,
+        obs_radius: int = 5,
+        path_length: int | None = None,
+        planner_sweeps: int | None = None,
+    ):
+        if obs_radius < 2:
+            raise ValueError(f"obs_radius must be >= 2 (a Boost's second waypoint must be visible), got {obs_radius}")
+        if num_background_agents < 0:
+            raise ValueError(f"num_background_agents must be >= 0, got {num_background_agents}")
+        self.height, self.width = height, width
+        self.num_background_agents = num_background_agents
+        self.obs_radius = obs_radius
+        self.path_length = 4 * obs_radius if path_length is None else path_length
+        if self.path_length < 2:
+            raise ValueError(f"path_length must be >= 2, got {self.path_length}")
+        default_sweeps = 2 * (2 * obs_radius + 1) if num_background_agents else 0
+        self.planner_sweeps = default_sweeps if planner_sweeps is None else planner_sweeps
+
+    @property
+    def obs_size(self) -> int:
+        return 2 * self.obs_radius + 1
+
+    @property
+    def num_actions(self) -> int:
+        return NUM_OPTIONS
+
+    def observation_space(self, params: EnvParams) -> gymnasium.spaces.Dict:
+        m = self.obs_size
+        return gymnasium.spaces.Dict(
+            {
+                "local": gymnasium.spaces.Box(tables.OUTSIDE_VALUE, tables.PATH_VALUE, (2, m, m), np.float32),
+                "vector": gymnasium.spaces.Box(-1.0, 1.0, (len(VECTOR_FEATURES),), np.float32),
+                "action_mask": gymnasium.spaces.MultiBinary(NUM_OPTIONS),
+            }
+        )
+
+    def action_space(self, params: EnvParams) -> gymnasium.spaces.Tuple:
+        return gymnasium.spaces.Tuple(
+            (gymnasium.spaces.Discrete(NUM_OPTIONS), gymnasium.spaces.Box(-1.0, 1.0, (2,), np.float32))
+        )
+
+    # ------------------------------------------------------------------------------------------
+    # Reset
+    # ------------------------------------------------------------------------------------------
+
+    def reset_env(self, key: jax.Array, params: EnvParams) -> tuple[dict, EnvState]:
+        num_bg = self.num_background_agents
+        # one threefry call for every draw of the reset (cheap enough to run on every auto-reset)
+        bits = jax.random.bits(key, (3 + 2 * num_bg,), jnp.uint32)
+        layout = (bits[0] % params.walls.shape[0]).astype(jnp.int32)
+        start_index = params.start_cells[layout, bits[1] % params.start_count[layout]].astype(jnp.int32)
+        goal_index = params.goal_cells[layout, start_index, bits[2] % params.goal_count[layout, start_index]]
+        start = jnp.where(params.fixed_start >= 0, params.fixed_start, self._cell_pos(start_index))
+        goal = jnp.where(params.fixed_goal >= 0, params.fixed_goal, self._cell_pos(goal_index.astype(jnp.int32)))
+        background = self._place_background(bits[3 : 3 + num_bg], layout, start, goal, params)
+        state = EnvState(
+            layout=layout,
+            agent_pos=start,
+            goal=goal,
+            time=jnp.int32(0),
+            option_budget=jnp.full((2,), params.option_budget, jnp.int32),
+            option_timer=jnp.zeros((2,), jnp.int32),
+            waypoints=jnp.stack([start, start]),
+            visited=dynamics.occupancy(start[None], self.height, self.width),
+            collisions=jnp.int32(0),
+            options_used=jnp.zeros((2,), jnp.int32),
+            invalid_options=jnp.int32(0),
+            waypoints_reached=jnp.int32(0),
+            episode_return=jnp.float32(0.0),
+            background_pos=background,
+            background_goal=self._sample_background_goals(bits[3 + num_bg :], layout, background, params),
+            background_moved=jnp.ones((num_bg,), bool),
+        )
+        obs, waypoints = self._observe(state, params)
+        return obs, state.replace(waypoints=waypoints)
+
+    def _cell_pos(self, index: jax.Array) -> jax.Array:
+        return jnp.stack([index // self.width, index % self.width]).astype(jnp.int32)
+
+    def _place_background(self, bits, layout, start, goal, params) -> jax.Array:
+        """N distinct free cells, none on the start or goal: a uniform draw, then linear probing through
+        the layout's free-cell list to the first cell still untaken (fixed starts from 'B' win)."""
+        num_bg = self.num_background_agents
+        taken = jnp.concatenate([start[None], goal[None], jnp.full((num_bg, 2), -1, jnp.int32)])
+        free_count = params.free_count[layout]
+        probes = jnp.arange(num_bg + 3)
+        for i in range(num_bg):
+            cells = params.component_cells[layout, (bits[i] % free_count + probes) % free_count].astype(jnp.int32)
+            candidates = jnp.stack([cells // self.width, cells % self.width], axis=-1)
+            clash = jnp.any(jnp.all(candidates[:, None, :] == taken[None, :, :], axis=-1), axis=-1)
+            chosen = candidates[jnp.argmin(clash)]
+            fixed = params.background_starts[i]
+            taken = taken.at[2 + i].set(jnp.where(fixed >= 0, fixed, chosen))
+        return taken[2:]
+
+    def _sample_background_goals(self, bits, layout, positions, params) -> jax.Array:
+        """A uniform cell of each agent's own component other than its cell (Learn-to-Follow's lifelong goals)."""
+        cell = positions[:, 0] * self.width + positions[:, 1]
+        size = params.component_size[layout, cell]
+        offset = params.component_offset[layout, cell]
+        pick = params.component_cells[layout, offset + bits % jnp.maximum(size - 1, 1)].astype(jnp.int32)
+        last = params.component_cells[layout, offset + jnp.maximum(size - 1, 0)].astype(jnp.int32)
+        pick = jnp.where(pick == cell, last, pick)
+        pick = jnp.where(size > 1, pick, cell)
+        return jnp.stack([pick // self.width, pick % self.width], axis=-1).astype(jnp.int32)
+
+    # ------------------------------------------------------------------------------------------
+    # Step
+    # ------------------------------------------------------------------------------------------
+
+    def action_mask(self, state: EnvState, params: EnvParams) -> jax.Array:
+        """bool[3]: NoOp always; an option while it is inactive and has budget left."""
+        available = (state.option_timer == 0) & (state.option_budget > 0)
+        return jnp.concatenate([jnp.ones((1,), bool), available])
+
+    def background_targets(self, key: jax.Array, state: EnvState, params: EnvParams) -> jax.Array:
+        """The background agents' requested cells, int32[N, 2]: the next cell of the static shortest path
+        to their goal (POGEMA's A* agents ignore other agents), or, for an agent that did not move on
+        the last step, one of POGEMA's five actions at random (its A* agent's stuck rule)."""
+        pos, goal = state.background_pos, state.background_goal
+        cell = pos[:, 0] * self.width + pos[:, 1]
+        goal_cell = goal[:, 0] * self.width + goal[:, 1]
+        nxt = params.next_hop[state.layout, goal_cell, cell].astype(jnp.int32)
+        planned = jnp.stack([nxt // self.width, nxt % self.width], axis=-1)
+        random_move = dynamics.POGEMA_MOVES[jax.random.randint(key, (pos.shape[0],), 0, 5)]
+        return jnp.where(state.background_moved[:, None], planned, pos + random_move)
+
+    def step_env(self, key: jax.Array, state: EnvState, action, params: EnvParams):
+        key_targets, key_goals = jax.random.split(key)
+        targets = self.background_targets(key_targets, state, params)
+        return self.transition(key_goals, state, action, targets, params)
+
+    def transition(self, key: jax.Array, state: EnvState, action, background_targets: jax.Array, params: EnvParams):
+        """The step given the background agents' requested cells (int32[N, 2]); `step_env` is
+        `background_targets` + this. Exposed so tests can script background moves (POGEMA parity)."""
+        option, heading = action
+        option = jnp.clip(jnp.asarray(option, jnp.int32), 0, NUM_OPTIONS - 1)
+        move = dynamics.DIRECTIONS[dynamics.heading_to_direction(jnp.asarray(heading, jnp.float32))]
+        valid = self.action_mask(state, params)[option]
+        chosen = jnp.where(valid, option, NOOP)
+        activate = chosen == jnp.array([PENETRATION, BOOST])
+        timer = jnp.where(activate, params.option_duration, state.option_timer)
+        penetrating, boosting = timer[0] > 0, timer[1] > 0
+        walls = params.walls[state.layout]
+
+        def enterable(cell, penetrate):
+            inside = dynamics.inside_map(cell, self.height, self.width)
+            wall = walls[jnp.clip(cell[..., 0], 0, self.height - 1), jnp.clip(cell[..., 1], 0, self.width - 1)]
+            return inside & (~wall | penetrate)
+
+        # Sub-move 1: the agent (index 0) and the background agents move together under `soft`.
+        positions = jnp.concatenate([state.agent_pos[None], state.background_pos])
+        targets = jnp.concatenate([(state.agent_pos + move)[None], background_targets])
+        is_agent = jnp.arange(positions.shape[0]) == 0
+        moved_to, moved = dynamics.resolve_soft(positions, targets, enterable(targets, is_agent & penetrating))
+        first, first_ok, background = moved_to[0], moved[0], moved_to[1:]
+
+        # Sub-move 2 (Boost): the agent alone, the background agents hold the cells they just took.
+        # A blocked first sub-move, or reaching the goal with it, ends the step.
+        held = dynamics.occupancy(background, self.height, self.width)
+        second_target = first + move
+        attempt = boosting & first_ok & ~jnp.all(first == state.goal)
+        free_of_agents = ~held[
+            jnp.clip(second_target[0], 0, self.height - 1), jnp.clip(second_target[1], 0, self.width - 1)
+        ]
+        second_ok = attempt & enterable(second_target, penetrating) & free_of_agents
+        second = jnp.where(second_ok, second_target, first)
+
+        # Penetration expiring with the agent inside a wall: relocate to the nearest free cell.
+        timer = jnp.maximum(timer - 1, 0)
+        relocate = penetrating & (timer[0] == 0) & walls[second[0], second[1]]
+        nearest = dynamics.nearest_free_cell(second, walls | held)
+        final = jnp.where(relocate, nearest, second)
+
+        collisions = (~first_ok).astype(jnp.int32) + (attempt & ~second_ok).astype(jnp.int32)
+        waypoint_hits = (first_ok & jnp.all(first == state.waypoints[0])).astype(jnp.int32) + (
+            second_ok & jnp.all(second == state.waypoints[1])
+        ).astype(jnp.int32)
+        terminated = jnp.all(final == state.goal)
+        time = state.time + 1
+        truncated = (time >= params.horizon) & ~terminated
+        reward = (
+            -params.step_penalty
+            + params.waypoint_reward * waypoint_hits
+            - params.collision_penalty * collisions
+            - jnp.where(activate[0], params.penetration_cost, 0.0)
+            - jnp.where(activate[1], params.boost_cost, 0.0)
+            + jnp.where(terminated, params.goal_reward, 0.0)
+        ).astype(jnp.float32)
+
+        background_moved = moved[1:]
+        arrived = jnp.all(background == state.background_goal, axis=-1)
+        fresh_goals = self._sample_background_goals(
+            jax.random.bits(key, (self.num_background_agents,), jnp.uint32), state.layout, background, params
+        )
+        visited = state.visited | dynamics.occupancy(jnp.stack([first, second, final]), self.height, self.width)
+        state = state.replace(
+            agent_pos=final,
+            time=time,
+            option_budget=state.option_budget - activate,
+            option_timer=timer,
+            visited=visited,
+            collisions=state.collisions + collisions,
+            options_used=state.options_used + activate,
+            invalid_options=state.invalid_options + ((option != NOOP) & ~valid),
+            waypoints_reached=state.waypoints_reached + waypoint_hits,
+            episode_return=state.episode_return + reward,
+            background_pos=background,
+            background_goal=jnp.where(arrived[:, None], fresh_goals, state.background_goal),
+            background_moved=background_moved,
+        )
+        obs, waypoints = self._observe(state, params)
+        state = state.replace(waypoints=waypoints)
+        info = self.episode_metrics(state, terminated, params)
+        return obs, state, reward, terminated, truncated, info
+
+    def episode_metrics(self, state: EnvState, terminated: jax.Array, params: EnvParams) -> dict[str, jax.Array]:
+        """Per-episode metrics, valid on the step where the episode ends (terminated | truncated)."""
+        free = ~params.walls[state.layout]
+        return {
+            "success": terminated,
+            "time_to_goal": jnp.where(terminated, state.time, params.horizon),  # TTG, = horizon on failure
+            "coverage": jnp.sum(state.visited & free) / params.free_count[state.layout],
+            "penetrations_used": state.options_used[0],
+            "boosts_used": state.options_used[1],
+            "collisions": state.collisions,
+            "invalid_options": state.invalid_options,
+            "waypoints_reached": state.waypoints_reached,
+            "episode_return": state.episode_return,
+            "episode_length": state.time,
+            "layout": state.layout,
+        }
+
+    # ------------------------------------------------------------------------------------------
+    # Observation
+    # ------------------------------------------------------------------------------------------
+
+    def _observe(self, state: EnvState, params: EnvParams) -> tuple[dict, jax.Array]:
+        """(obs, int32[2, 2] waypoints path[1], path[2])."""
+        r, m = self.obs_radius, self.obs_size
+        pos = state.agent_pos
+        path = planner.plan_path(
+            params,
+            state.layout,
+            pos,
+            state.goal,
+            state.background_pos,
+            r,
+            self.path_length,
+            self.planner_sweeps,
+        )
+        # local_base is padded by r, so the window of map cell (row, col) starts at padded (row, col)
+        walls_view = jax.lax.dynamic_slice(params.local_base, (state.layout, pos[0], pos[1]), (1, m, m))[0]
+        rel = path - pos + r
+        in_window = jnp.all((rel >= 0) & (rel < m), axis=-1)
+        drawn = jnp.cumprod(in_window).astype(bool)  # Learn-to-Follow stops at the first cell outside
+        channel0 = walls_view.at[jnp.where(drawn, rel[:, 0], m), rel[:, 1]].set(tables.PATH_VALUE, mode="drop")
+        bg_rel = state.background_pos - pos + r
+        seen = jnp.all((bg_rel >= 0) & (bg_rel < m), axis=-1)
+        channel1 = jnp.zeros((m, m), jnp.float32).at[jnp.where(seen, bg_rel[:, 0], m), bg_rel[:, 1]].set(
+            1.0, mode="drop"
+        )
+        to_axes = lambda delta: jnp.stack([delta[1], -delta[0]]).astype(jnp.float32)  # noqa: E731
+        budget = jnp.maximum(params.option_budget, 1)
+        duration = jnp.maximum(params.option_duration, 1)
+        vector = jnp.concatenate(
+            [
+                to_axes(path[1] - pos),
+                to_axes(state.goal - pos) / max(self.height, self.width),
+                state.option_budget / budget,
+                (state.option_timer > 0).astype(jnp.float32),
+                state.option_timer / duration,
+                (state.time / params.horizon)[None],
+                params.walls[state.layout, pos[0], pos[1]][None].astype(jnp.float32),
+            ]
+        ).astype(jnp.float32)
+        obs = {
+            "local": jnp.stack([channel0, channel1]),
+            "vector": vector,
+            "action_mask": self.action_mask(state, params),
+        }
+        return obs, path[1:3]

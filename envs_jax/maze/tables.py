@@ -1,0 +1,137 @@
+"""Build `EnvParams` from wall arrays: every table the jitted env gathers from, computed once in numpy."""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+import numpy as np
+
+from envs_jax.maze import layouts
+from envs_jax.maze.types import EnvParams
+
+# Channel-0 values of the local observation. Walls and path follow Learn-to-Follow (walls -1, path +1);
+# outside the map reads -2 so a policy can tell an impassable edge from a wall Penetration can enter.
+FREE_VALUE, WALL_VALUE, OUTSIDE_VALUE, PATH_VALUE = 0.0, -1.0, -2.0, 1.0
+
+# EnvParams fields built here from the layouts; every other field is a user-settable option.
+TABLE_FIELDS = (
+    "walls",
+    "local_base",
+    "distance",
+    "next_hop",
+    "start_cells",
+    "start_count",
+    "goal_cells",
+    "goal_count",
+    "component_cells",
+    "component_offset",
+    "component_size",
+    "free_count",
+    "fixed_start",
+    "fixed_goal",
+    "background_starts",
+)
+
+
+def _padded_lists(masks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """For bool[..., C] masks: (int16[..., C] indices of True cells, padded with the first, int32 counts)."""
+    counts = masks.sum(-1).astype(np.int32)
+    order = np.argsort(~masks, axis=-1, kind="stable").astype(np.int16)
+    first = order[..., :1]
+    padded = np.where(np.arange(masks.shape[-1]) < counts[..., None], order, first)
+    return padded.astype(np.int16), counts
+
+
+def _component_tables(walls: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    labels = layouts.components(walls).ravel()
+    key = np.where(labels < 0, labels.max() + 1, labels)
+    order = np.argsort(key, kind="stable").astype(np.int16)
+    sizes = np.bincount(labels[labels >= 0], minlength=max(labels.max() + 1, 1))
+    starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
+    offset = np.where(labels >= 0, starts[np.maximum(labels, 0)], 0).astype(np.int32)
+    size = np.where(labels >= 0, sizes[np.maximum(labels, 0)], 0).astype(np.int32)
+    return order, offset, size
+
+
+def build_params(
+    walls: np.ndarray,
+    obs_radius: int,
+    min_start_goal_distance: int,
+    num_background_agents: int,
+    fixed_start: tuple[int, int] | None = None,
+    fixed_goal: tuple[int, int] | None = None,
+    background_starts: tuple[tuple[int, int], ...] = (),
+    **reward_and_options,
+) -> EnvParams:
+    """Precompute the tables of bool[L, H, W] layouts and validate that episodes can be sampled.
+
+    Raises ValueError when a layout cannot host an episode (too few free cells, no start/goal pair at
+    the minimum distance, a fixed goal unreachable from the fixed start).
+    """
+    walls = np.asarray(walls, dtype=bool)
+    if walls.ndim == 2:
+        walls = walls[None]
+    num_layouts, height, width = walls.shape
+    cells = height * width
+    distance = np.stack([layouts.distance_table(w) for w in walls])
+    next_hop = np.stack([layouts.next_hop_table(w, d) for w, d in zip(walls, distance, strict=True)])
+
+    free_count = (~walls).reshape(num_layouts, -1).sum(-1).astype(np.int32)
+    needed = 2 + num_background_agents
+    for index, count in enumerate(free_count):
+        if count < needed:
+            raise ValueError(
+                f"layout {index} has {count} free cells; it needs at least {needed} "
+                f"(start, goal and {num_background_agents} background agents)"
+            )
+    # distance is goal-major: distance[l, goal, start]; the pair is valid in either direction (BFS is symmetric)
+    free = ~walls.reshape(num_layouts, cells)
+    pair_ok = (distance >= min_start_goal_distance) & (distance < layouts.UNREACHABLE)
+    hosts = free.copy()
+    for r, c in background_starts:  # a 'B' cell is taken at reset, so no start or goal there
+        hosts[:, r * width + c] = False
+    pair_ok &= hosts[:, :, None] & hosts[:, None, :]
+    if fixed_start is not None:
+        start_index = fixed_start[0] * width + fixed_start[1]
+        goal_index = fixed_goal[0] * width + fixed_goal[1]
+        for index in range(num_layouts):
+            if distance[index, goal_index, start_index] >= layouts.UNREACHABLE:
+                raise ValueError(f"goal {tuple(fixed_goal)} is unreachable from start {tuple(fixed_start)}")
+        pair_ok = np.zeros_like(pair_ok)
+        pair_ok[:, goal_index, start_index] = True
+    start_ok = pair_ok.any(axis=1)
+    for index in range(num_layouts):
+        if not start_ok[index].any():
+            raise ValueError(
+                f"layout {index} has no start/goal pair at shortest-path distance >= "
+                f"{min_start_goal_distance}; lower min_start_goal_distance"
+            )
+    start_cells, start_count = _padded_lists(start_ok)
+    goal_cells, goal_count = _padded_lists(np.swapaxes(pair_ok, 1, 2))
+    comp = [_component_tables(w) for w in walls]
+
+    base = np.where(walls, WALL_VALUE, FREE_VALUE).astype(np.float32)
+    r = obs_radius
+    local_base = np.pad(base, [(0, 0), (r, r), (r, r)], constant_values=OUTSIDE_VALUE)
+
+    bg_starts = np.full((num_background_agents, 2), -1, dtype=np.int32)
+    for i, cell in enumerate(background_starts):
+        bg_starts[i] = cell
+    as_pos = lambda cell: jnp.asarray(cell if cell is not None else (-1, -1), dtype=jnp.int32)  # noqa: E731
+    return EnvParams(
+        walls=jnp.asarray(walls),
+        local_base=jnp.asarray(local_base),
+        distance=jnp.asarray(distance),
+        next_hop=jnp.asarray(next_hop),
+        start_cells=jnp.asarray(start_cells),
+        start_count=jnp.asarray(start_count),
+        goal_cells=jnp.asarray(goal_cells),
+        goal_count=jnp.asarray(goal_count),
+        component_cells=jnp.asarray(np.stack([c[0] for c in comp])),
+        component_offset=jnp.asarray(np.stack([c[1] for c in comp])),
+        component_size=jnp.asarray(np.stack([c[2] for c in comp])),
+        free_count=jnp.asarray(free_count),
+        fixed_start=as_pos(fixed_start),
+        fixed_goal=as_pos(fixed_goal),
+        background_starts=jnp.asarray(bg_starts),
+        **reward_and_options,
+    )

@@ -1,0 +1,1 @@
+"""Entry points: config -> train -> save."""

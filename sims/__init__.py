@@ -1,0 +1,1 @@
+"""Host-side simulators (the JSBSim air-combat env)."""

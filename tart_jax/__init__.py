@@ -1,0 +1,1 @@
+"""TART: the trainer (networks, losses, PPO and the baselines)."""
