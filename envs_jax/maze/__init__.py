@@ -1,10 +1,10 @@
 """Budgeted hybrid-action maze (paper Sec. IV-A) as a pure-JAX env.
 
-    env, params = envs_jax.maze.make("medium")              # the 10 training layouts
-    env, params = envs_jax.maze.make("medium", split="test") # the 10 unseen test layouts
-    env, params = envs_jax.maze.from_ascii(["S..#", "...G"])
-    obs, state = env.reset(key, params)
-    obs, state, reward, terminated, truncated, info = env.step(key, state, (a_d, a_c), params)
+env, params = envs_jax.maze.make("medium")              # the 10 training layouts
+env, params = envs_jax.maze.make("medium", split="test") # the 10 unseen test layouts
+env, params = envs_jax.maze.from_ascii(["S..#", "...G"])
+obs, state = env.reset(key, params)
+obs, state, reward, terminated, truncated, info = env.step(key, state, (a_d, a_c), params)
 """
 
 from __future__ import annotations
@@ -66,6 +66,7 @@ def from_walls(
     params = tables.build_params(
         walls,
         obs_radius=env.obs_radius,
+        path_length=env.path_length,
         min_start_goal_distance=min_start_goal_distance,
         num_background_agents=num_background_agents,
         fixed_start=start,

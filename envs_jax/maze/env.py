@@ -64,7 +64,7 @@ class MazeEnv(Environment):
         self.path_length = 4 * obs_radius if path_length is None else path_length
         if self.path_length < 2:
             raise ValueError(f"path_length must be >= 2, got {self.path_length}")
-        default_sweeps = 2 * (2 * obs_radius + 1) if num_background_agents else 0
+        default_sweeps = obs_radius + 1 if num_background_agents else 0
         self.planner_sweeps = default_sweeps if planner_sweeps is None else planner_sweeps
 
     @property
@@ -220,8 +220,7 @@ class MazeEnv(Environment):
         # Penetration expiring with the agent inside a wall: relocate to the nearest free cell.
         timer = jnp.maximum(timer - 1, 0)
         relocate = penetrating & (timer[0] == 0) & walls[second[0], second[1]]
-        nearest = dynamics.nearest_free_cell(second, walls | held)
-        final = jnp.where(relocate, nearest, second)
+        final = jnp.where(relocate, self._nearest_free_cell(second, background, state.layout, params), second)
 
         collisions = (~first_ok).astype(jnp.int32) + (attempt & ~second_ok).astype(jnp.int32)
         waypoint_hits = (first_ok & jnp.all(first == state.waypoints[0])).astype(jnp.int32) + (
@@ -265,6 +264,14 @@ class MazeEnv(Environment):
         info = self.episode_metrics(state, terminated, params)
         return obs, state, reward, terminated, truncated, info
 
+    def _nearest_free_cell(self, pos, background, layout, params) -> jax.Array:
+        """The free cell nearest to pos that no background agent holds (Manhattan steps, ties to the
+        lowest row, then column: `tables.relocation_table`; `dynamics.nearest_free_cell` is the rule)."""
+        cells = params.relocation_cells[layout, pos[0] * self.width + pos[1]].astype(jnp.int32)
+        held = jnp.any(cells[:, None] == background[None, :, 0] * self.width + background[None, :, 1], axis=1)
+        cell = cells[jnp.argmin(held)]
+        return jnp.stack([cell // self.width, cell % self.width]).astype(jnp.int32)
+
     def episode_metrics(self, state: EnvState, terminated: jax.Array, params: EnvParams) -> dict[str, jax.Array]:
         """Per-episode metrics, valid on the step where the episode ends (terminated | truncated)."""
         free = ~params.walls[state.layout]
@@ -290,26 +297,35 @@ class MazeEnv(Environment):
         """(obs, int32[2, 2] waypoints path[1], path[2])."""
         r, m = self.obs_radius, self.obs_size
         pos = state.agent_pos
-        path = planner.plan_path(
-            params,
-            state.layout,
-            pos,
-            state.goal,
-            state.background_pos,
-            r,
-            self.path_length,
-            self.planner_sweeps,
-        )
         # local_base is padded by r, so the window of map cell (row, col) starts at padded (row, col)
         walls_view = jax.lax.dynamic_slice(params.local_base, (state.layout, pos[0], pos[1]), (1, m, m))[0]
-        rel = path - pos + r
-        in_window = jnp.all((rel >= 0) & (rel < m), axis=-1)
-        drawn = jnp.cumprod(in_window).astype(bool)  # Learn-to-Follow stops at the first cell outside
-        channel0 = walls_view.at[jnp.where(drawn, rel[:, 0], m), rel[:, 1]].set(tables.PATH_VALUE, mode="drop")
+        if self.num_background_agents == 0:
+            # static plan: waypoints from the next-hop table, the drawing from its precomputed bits
+            path = planner.static_path(params, state.layout, pos, state.goal, 2)
+            words = params.path_bits[state.layout, state.goal[0] * self.width + state.goal[1]]
+            words = words[pos[0] * self.width + pos[1]]
+            bits = (words[:, None] >> jnp.arange(32, dtype=jnp.uint32)[None, :]) & 1
+            on_path = bits.reshape(-1)[: m * m].reshape(m, m).astype(bool)
+            channel0 = jnp.where(on_path, tables.PATH_VALUE, walls_view)
+        else:
+            path = planner.plan_path(
+                params,
+                state.layout,
+                pos,
+                state.goal,
+                state.background_pos,
+                r,
+                self.path_length,
+                self.planner_sweeps,
+            )
+            rel = path - pos + r
+            in_window = jnp.all((rel >= 0) & (rel < m), axis=-1)
+            drawn = jnp.cumprod(in_window).astype(bool)  # Learn-to-Follow stops at the first cell outside
+            channel0 = walls_view.at[jnp.where(drawn, rel[:, 0], m), rel[:, 1]].set(tables.PATH_VALUE, mode="drop")
         bg_rel = state.background_pos - pos + r
         seen = jnp.all((bg_rel >= 0) & (bg_rel < m), axis=-1)
-        channel1 = jnp.zeros((m, m), jnp.float32).at[jnp.where(seen, bg_rel[:, 0], m), bg_rel[:, 1]].set(
-            1.0, mode="drop"
+        channel1 = (
+            jnp.zeros((m, m), jnp.float32).at[jnp.where(seen, bg_rel[:, 0], m), bg_rel[:, 1]].set(1.0, mode="drop")
         )
         to_axes = lambda delta: jnp.stack([delta[1], -delta[0]]).astype(jnp.float32)  # noqa: E731
         budget = jnp.maximum(params.option_budget, 1)

@@ -257,9 +257,13 @@ DIFFICULTIES = {
     # Easy: 10x10 simple mazes with a trivial shortest path.
     "easy": DifficultySpec(size=10, num_background_agents=0, min_start_goal_distance=6, kind="open", min_free_cells=75),
     # Medium: 20x20 mazes with complex layouts.
-    "medium": DifficultySpec(size=20, num_background_agents=0, min_start_goal_distance=12, kind="maze", min_free_cells=220),
+    "medium": DifficultySpec(
+        size=20, num_background_agents=0, min_start_goal_distance=12, kind="maze", min_free_cells=220
+    ),
     # Hard: the Medium kind with 8 background agents (congestion in narrow passages).
-    "hard": DifficultySpec(size=20, num_background_agents=8, min_start_goal_distance=12, kind="maze", min_free_cells=220),
+    "hard": DifficultySpec(
+        size=20, num_background_agents=8, min_start_goal_distance=12, kind="maze", min_free_cells=220
+    ),
 }
 
 

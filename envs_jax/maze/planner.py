@@ -1,16 +1,16 @@
 """The heuristic path decider that supplies waypoints (Learn-to-Follow's planner, paper Sec. IV-A).
 
-One planner serves every difficulty. It works in the agent's (m + 2) x (m + 2) window (the m x m
-observation window plus a ring), over a distance-to-goal field:
-  * the field starts from the precomputed static BFS distances (exact without background agents);
-  * on Hard, entering a cell held by a background agent the agent can see costs `agent_path_cost`
-    extra, and `sweeps` rounds of Bellman-Ford relaxation raise the field inside the window from that
-    lower bound towards the cost-aware distances. The ring keeps static values, so beyond the window
-    the plan follows the static shortest path.
-This is Learn-to-Follow's "static cost + cost of observed agents, replanned every step" with two
-documented simplifications: the agent cost is what is seen now (not accumulated since the goal was
-set), and no static centrality penalty. The path is the greedy descent of that field from the agent,
-ties broken in direction order up, down, left, right.
+Replanned at every observation. Two cases, chosen by the env's static shape:
+  * no background agents (Easy, Medium): the static shortest path, read off the precomputed next-hop
+    table (exact BFS; ties go to the first direction of up, down, left, right);
+  * background agents (Hard): a cost-aware plan in the agent's window. Entering a cell held by a
+    background agent the agent can see costs `agent_path_cost` extra, as Learn-to-Follow adds the
+    count of observed agents to a cell's cost. The distance-to-goal field starts from the static BFS
+    distances (a lower bound) and `sweeps` rounds of Bellman-Ford relaxation raise it inside the
+    (2r + 3)^2 window (the observation window plus a ring that keeps static values); the path is the
+    greedy descent of that field. Beyond the window the plan follows the static shortest path.
+    Documented simplifications against Learn-to-Follow: the agent cost is what is seen now (not
+    accumulated since the goal was set), and there is no static centrality penalty.
 """
 
 from __future__ import annotations
@@ -19,76 +19,93 @@ import jax
 import jax.numpy as jnp
 
 from envs_jax.maze.dynamics import DIRECTIONS
+from envs_jax.maze.layouts import UNREACHABLE
 
 INFINITE_COST = 1.0e6
 
 
-def plan_path(
-    params,
-    layout: jax.Array,
-    pos: jax.Array,
-    goal: jax.Array,
-    background_pos: jax.Array,
-    radius: int,
-    path_length: int,
-    sweeps: int,
-) -> jax.Array:
-    """The planned path from pos: int32[path_length + 1, 2], path[0] = pos, then the next cells.
+def static_path(params, layout: jax.Array, pos: jax.Array, goal: jax.Array, path_length: int) -> jax.Array:
+    """int32[path_length + 1, 2]: pos, then the next cells of the static shortest path (the goal repeats)."""
+    width = params.walls.shape[2]
+    goal_cell = goal[0] * width + goal[1]
+    cell = pos[0] * width + pos[1]
+    cells = [cell]
+    for _ in range(path_length):  # unrolled: a chain of gathers is far cheaper than a scan here
+        cell = params.next_hop[layout, goal_cell, cell].astype(jnp.int32)
+        cells.append(cell)
+    cells = jnp.stack(cells)
+    return jnp.stack([cells // width, cells % width], axis=-1)
 
-    The path stops (repeats its last cell) at the goal, where no path exists, and one cell after it
-    leaves the window. Waypoints are path[1] (and path[2] for a Boost's second sub-move).
 
-    Args:
-      params: EnvParams. layout: int32. pos, goal: int32[2]. background_pos: int32[N, 2].
-      radius: r of the observation window; path_length, sweeps: static ints.
+def window_field(params, layout, pos, goal, background_pos, radius: int, sweeps: int) -> tuple[jax.Array, jax.Array]:
+    """The cost-aware distance-to-goal field of the (2r + 3)^2 window around pos.
+
+    Returns (float32[S, S] field, float32[S, S] cost of entering each cell, INFINITE_COST where it
+    cannot be entered), S = 2r + 3, window cell (i, j) = map cell pos + (i, j) - (r + 1).
     """
-    height, width = params.walls.shape[1:]
-    size = 2 * radius + 3  # observation window plus one ring
+    size = 2 * radius + 3
+    goal_cell = goal[0] * params.walls.shape[2] + goal[1]
+    # padded tables (by r + 1): the window of map cell pos starts at padded index pos
+    static = jax.lax.dynamic_slice(params.distance_padded, (layout, goal_cell, pos[0], pos[1]), (1, 1, size, size))[
+        0, 0
+    ].astype(jnp.float32)
+    free = static < UNREACHABLE
+    field = jnp.where(free, static, INFINITE_COST)
     offsets = jnp.arange(size) - (radius + 1)
-    rows, cols = pos[0] + offsets[:, None], pos[1] + offsets[None, :]
-    inside = (rows >= 0) & (rows < height) & (cols >= 0) & (cols < width)
-    rows_c, cols_c = jnp.clip(rows, 0, height - 1), jnp.clip(cols, 0, width - 1)
-    cell = rows_c * width + cols_c
-    goal_index = goal[0] * width + goal[1]
-    static = params.distance[layout, goal_index][cell].astype(jnp.float32)
-    free = inside & ~params.walls[layout][rows_c, cols_c]
-    field = jnp.where(free & (static < 10_000), static, INFINITE_COST)
+    rel = background_pos - pos + radius + 1
+    visible = jnp.all(jnp.abs(background_pos - pos) <= radius, axis=-1)
+    seen = (
+        jnp.zeros((size, size), jnp.float32)
+        .at[jnp.where(visible, rel[:, 0], size), rel[:, 1]]
+        .add(params.agent_path_cost, mode="drop")
+    )
+    cost = jnp.where(free, 1.0 + seen, INFINITE_COST)
+    is_goal = ((pos[0] + offsets)[:, None] == goal[0]) & ((pos[1] + offsets)[None, :] == goal[1])
+    update = (free & ~is_goal)[1:-1, 1:-1]
 
-    cost = jnp.ones((size, size), dtype=jnp.float32)
-    if background_pos.shape[0] > 0 and sweeps > 0:
-        rel = background_pos - pos + radius + 1
-        visible = jnp.all(jnp.abs(background_pos - pos) <= radius, axis=-1)
-        seen = jnp.zeros((size, size), jnp.float32).at[rel[:, 0], rel[:, 1]].add(
-            jnp.where(visible, params.agent_path_cost, 0.0), mode="drop"
+    def relax(_, field):
+        enter = cost + field  # (S, S); the ring only feeds the interior, it is never updated
+        best = jnp.minimum(
+            jnp.minimum(enter[:-2, 1:-1], enter[2:, 1:-1]), jnp.minimum(enter[1:-1, :-2], enter[1:-1, 2:])
         )
-        cost = cost + seen
-        is_goal = (rows == goal[0]) & (cols == goal[1])
-        interior = jnp.zeros((size, size), dtype=bool).at[1:-1, 1:-1].set(True)
-        update = interior & free & ~is_goal
+        inner = jnp.where(update, jnp.minimum(best, INFINITE_COST), field[1:-1, 1:-1])
+        return field.at[1:-1, 1:-1].set(inner)
 
-        def relax(_, field):
-            enter = jnp.where(free, cost + field, INFINITE_COST)
-            padded = jnp.pad(enter, 1, constant_values=INFINITE_COST)
-            best = jnp.minimum(
-                jnp.minimum(padded[:-2, 1:-1], padded[2:, 1:-1]), jnp.minimum(padded[1:-1, :-2], padded[1:-1, 2:])
-            )
-            return jnp.where(update, jnp.minimum(best, INFINITE_COST), field)
+    field = jax.lax.fori_loop(0, sweeps, relax, field)
+    return field, cost
 
-        field = jax.lax.fori_loop(0, sweeps, relax, field)
 
-    enter = jnp.where(free, cost + field, INFINITE_COST)
-    enter = jnp.pad(enter, 1, constant_values=INFINITE_COST)  # window index (i, j) -> enter[i + 1, j + 1]
-    centre = jnp.array([radius + 1, radius + 1], dtype=jnp.int32)
-    goal_window = goal - pos + centre
+def window_path(field, cost, pos, goal, radius: int, path_length: int) -> jax.Array:
+    """int32[path_length + 1, 2]: greedy descent of a window field from pos; it stops at the goal, where
+    no neighbour can be entered, and one cell after leaving the observation window."""
+    size = 2 * radius + 3
+    enter = jnp.pad(jnp.minimum(cost + field, INFINITE_COST), 1, constant_values=INFINITE_COST)
+    # every cell's best neighbour at once, so the walk below is one gather a step
+    options = jnp.stack(
+        [enter[1 + dr : size + 1 + dr, 1 + dc : size + 1 + dc] for dr, dc in DIRECTIONS.tolist()], axis=-1
+    )
+    best = jnp.argmin(options, axis=-1)  # first minimum: direction order breaks ties
+    offsets = jnp.arange(size) - (radius + 1)
+    at_goal = ((pos[0] + offsets)[:, None] == goal[0]) & ((pos[1] + offsets)[None, :] == goal[1])
+    interior = jnp.zeros((size, size), dtype=bool).at[1:-1, 1:-1].set(True)
+    stop = at_goal | (jnp.min(options, axis=-1) >= INFINITE_COST) | ~interior
+    step = jnp.where(stop[..., None], 0, DIRECTIONS[best])  # (S, S, 2)
+    flat_step = step.reshape(size * size, 2)
+    at = jnp.array([radius + 1, radius + 1], dtype=jnp.int32)
+    cells = [at]
+    for _ in range(path_length):
+        at = at + flat_step[at[0] * size + at[1]]
+        cells.append(at)
+    return jnp.stack(cells) - (radius + 1) + pos
 
-    def descend(at, _):
-        options = enter[at[0] + 1 + DIRECTIONS[:, 0], at[1] + 1 + DIRECTIONS[:, 1]]
-        best = jnp.argmin(options)  # first minimum: direction order breaks ties
-        in_interior = jnp.all((at >= 1) & (at <= size - 2))
-        stop = jnp.all(at == goal_window) | (options[best] >= INFINITE_COST) | ~in_interior
-        nxt = jnp.where(stop, at, at + DIRECTIONS[best])
-        return nxt, nxt
 
-    _, steps = jax.lax.scan(descend, centre, None, length=path_length)
-    window_path = jnp.concatenate([centre[None], steps], axis=0)
-    return window_path - centre + pos
+def plan_path(params, layout, pos, goal, background_pos, radius: int, path_length: int, sweeps: int) -> jax.Array:
+    """The planned path from pos: int32[path_length + 1, 2], path[0] = pos.
+
+    Waypoints are path[1] (and path[2] for a Boost's second sub-move). With no background agents or
+    sweeps = 0 this is the static shortest path.
+    """
+    if background_pos.shape[0] == 0 or sweeps == 0:
+        return static_path(params, layout, pos, goal, path_length)
+    field, cost = window_field(params, layout, pos, goal, background_pos, radius, sweeps)
+    return window_path(field, cost, pos, goal, radius, path_length)

@@ -18,6 +18,9 @@ TABLE_FIELDS = (
     "local_base",
     "distance",
     "next_hop",
+    "distance_padded",
+    "relocation_cells",
+    "path_bits",
     "start_cells",
     "start_count",
     "goal_cells",
@@ -52,9 +55,48 @@ def _component_tables(walls: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.nda
     return order, offset, size
 
 
+def path_window_bits(next_hop: np.ndarray, width: int, radius: int, path_length: int) -> np.ndarray:
+    """uint32[C (goal), C (cell), ceil(m^2 / 32)]: the static path's cells in the m x m window, as bits.
+
+    Bit i * m + j is set when window cell (i, j) is on the drawn path: the path from the cell, its
+    first `path_length` steps, up to the first cell outside the window (Learn-to-Follow's drawing).
+    Precomputed so the observation reads the drawing instead of walking the path every step.
+    """
+    m = 2 * radius + 1
+    cells = next_hop.shape[0]
+    goal = np.arange(cells)[:, None].repeat(cells, axis=1)
+    source = np.arange(cells)[None, :].repeat(cells, axis=0)
+    origin_r, origin_c = np.divmod(source, width)
+    words = np.zeros((cells, cells, (m * m + 31) // 32), dtype=np.uint32)
+    drawing = np.ones((cells, cells), dtype=bool)
+    cell = source
+    for _ in range(path_length + 1):
+        r, c = np.divmod(cell, width)
+        wr, wc = r - origin_r + radius, c - origin_c + radius
+        drawing &= (wr >= 0) & (wr < m) & (wc >= 0) & (wc < m)
+        goal_index, source_index = np.nonzero(drawing)  # one bit per (goal, source): no index repeats
+        bit = (wr * m + wc)[drawing]
+        words[goal_index, source_index, bit // 32] |= np.uint32(1) << (bit % 32).astype(np.uint32)
+        cell = next_hop[goal, cell].astype(np.int64)
+    return words
+
+
+def relocation_table(walls: np.ndarray, count: int) -> np.ndarray:
+    """int16[C, count]: for every cell, the `count` free cells nearest to it in grid steps (Manhattan),
+    ties to the lowest row, then column. The env takes the first one no background agent holds, so
+    `count` = N + 1 always leaves one."""
+    height, width = walls.shape
+    rows, cols = np.divmod(np.arange(height * width), width)
+    steps = np.abs(rows[:, None] - rows[None, :]) + np.abs(cols[:, None] - cols[None, :])
+    order_key = np.where(walls.ravel()[None, :], np.iinfo(np.int64).max, steps * height * width + np.arange(rows.size))
+    count = min(count, int((~walls).sum()))
+    return np.argsort(order_key, axis=1, kind="stable")[:, :count].astype(np.int16)
+
+
 def build_params(
     walls: np.ndarray,
     obs_radius: int,
+    path_length: int,
     min_start_goal_distance: int,
     num_background_agents: int,
     fixed_start: tuple[int, int] | None = None,
@@ -112,6 +154,21 @@ def build_params(
     base = np.where(walls, WALL_VALUE, FREE_VALUE).astype(np.float32)
     r = obs_radius
     local_base = np.pad(base, [(0, 0), (r, r), (r, r)], constant_values=OUTSIDE_VALUE)
+    free_distance = np.where(
+        walls.reshape(num_layouts, 1, height, width),
+        layouts.UNREACHABLE,
+        distance.reshape(num_layouts, cells, height, width),
+    )
+    distance_padded = np.pad(
+        free_distance, [(0, 0), (0, 0), (r + 1, r + 1), (r + 1, r + 1)], constant_values=layouts.UNREACHABLE
+    ).astype(np.int16)
+    relocation = np.stack([relocation_table(w, num_background_agents + 1) for w in walls])
+    # the static drawing is only read without background agents (Hard plans around them each step)
+    path_bits = np.stack(
+        [path_window_bits(h, width, r, path_length) for h in next_hop]
+        if num_background_agents == 0
+        else [np.zeros((1, 1, 1), np.uint32)] * num_layouts
+    )
 
     bg_starts = np.full((num_background_agents, 2), -1, dtype=np.int32)
     for i, cell in enumerate(background_starts):
@@ -122,6 +179,9 @@ def build_params(
         local_base=jnp.asarray(local_base),
         distance=jnp.asarray(distance),
         next_hop=jnp.asarray(next_hop),
+        distance_padded=jnp.asarray(distance_padded),
+        relocation_cells=jnp.asarray(relocation),
+        path_bits=jnp.asarray(path_bits),
         start_cells=jnp.asarray(start_cells),
         start_count=jnp.asarray(start_count),
         goal_cells=jnp.asarray(goal_cells),
