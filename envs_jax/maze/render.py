@@ -6,6 +6,7 @@ matplotlib's object API with the Agg canvas (no pyplot, so no global figure stat
 
 from __future__ import annotations
 
+import functools
 import os
 import tempfile
 from collections.abc import Callable
@@ -188,9 +189,11 @@ def record_episode(env, params: EnvParams, policy: Policy, key: jax.Array, max_s
     int[2], terminated, truncated, and the env's per-episode metrics (success, time_to_goal, ...).
     """
     max_steps = int(params.horizon) if max_steps is None else max_steps
-    step = jax.jit(env.step_env)
+    # jit the class's functions with env static: jax then reuses the compile across calls (a bound method
+    # is a new object every time, so jax.jit(env.step_env) would compile again on every episode)
+    step = functools.partial(jax.jit(type(env).step_env, static_argnums=0), env)
     key, reset_key = jax.random.split(key)
-    obs, state = jax.jit(env.reset)(reset_key, params)
+    obs, state = jax.jit(type(env).reset, static_argnums=0)(env, reset_key, params)
     positions, backgrounds = [np.asarray(state.agent_pos)], [np.asarray(state.background_pos)]
     executed, requested, waypoints, rewards = [], [], [], []
     info, terminated, truncated = {}, False, False

@@ -113,6 +113,21 @@ def build_params(
     if walls.ndim == 2:
         walls = walls[None]
     num_layouts, height, width = walls.shape
+    as_cell = lambda cell: None if cell is None else (int(cell[0]), int(cell[1]))  # noqa: E731  (no int8 overflow)
+    fixed_start, fixed_goal = as_cell(fixed_start), as_cell(fixed_goal)
+    background_starts = tuple(as_cell(cell) for cell in background_starts)
+    if (fixed_start is None) != (fixed_goal is None):
+        raise ValueError("give both a fixed start and a fixed goal, or neither")
+    if len(background_starts) > num_background_agents:
+        raise ValueError(f"{len(background_starts)} background starts for {num_background_agents} background agents")
+    named = [("start", fixed_start), ("goal", fixed_goal)] + [("background start", c) for c in background_starts]
+    for name, cell in named:
+        if cell is None:
+            continue
+        if not (0 <= cell[0] < height and 0 <= cell[1] < width):
+            raise ValueError(f"{name} {cell} is outside the {height}x{width} map")
+        if walls[:, cell[0], cell[1]].any():
+            raise ValueError(f"{name} {cell} is a wall cell")
     cells = height * width
     distance = np.stack([layouts.distance_table(w) for w in walls])
     next_hop = np.stack([layouts.next_hop_table(w, d) for w, d in zip(walls, distance, strict=True)])
