@@ -232,3 +232,25 @@ def test_soft_rule_closed_form_cases():
     pos4 = jnp.array([[0, 0], [0, 1], [1, 1], [1, 0]])
     new, moved = resolve(pos4, jnp.roll(pos4, -1, axis=0), jnp.ones(4, bool))
     assert new.tolist() == jnp.roll(pos4, -1, axis=0).tolist() and moved.all()
+
+
+def _episode_return(env, params, actions, gamma):
+    out = scripted(env, params, actions)
+    assert bool(out[-1][3]), "the scripted episode must reach the goal"
+    return sum(gamma**t * float(o[2]) for t, o in enumerate(out))
+
+
+@pytest.mark.parametrize("gamma", [1.0, 0.99])
+def test_default_rewards_make_boost_pay_on_a_corridor_and_penetration_at_a_chokepoint(gamma):
+    env, params = maze.from_ascii(["S" + "." * 14 + "G"])
+    follow = [(NOOP, RIGHT)] * 15
+    boosted = [(BOOST, RIGHT), (NOOP, RIGHT), (BOOST, RIGHT), (NOOP, RIGHT)] + [(NOOP, RIGHT)] * 7
+    assert _episode_return(env, params, boosted, gamma) > _episode_return(env, params, follow, gamma)
+    env, params = maze.from_ascii(["S#G", ".#.", ".#.", ".#.", "..."])
+    detour = [(NOOP, DOWN)] * 4 + [(NOOP, RIGHT)] * 2 + [(NOOP, UP)] * 4
+    through = [(PEN, RIGHT), (NOOP, RIGHT)]
+    assert _episode_return(env, params, through, gamma) > _episode_return(env, params, detour, gamma)
+    # and an option used where it does not help costs: Penetration on the corridor
+    env, params = maze.from_ascii(["S" + "." * 14 + "G"])
+    wasted = [(PEN, RIGHT)] + [(NOOP, RIGHT)] * 14
+    assert _episode_return(env, params, wasted, gamma) < _episode_return(env, params, follow, gamma)

@@ -194,3 +194,14 @@ def test_sampled_starts_and_goals_respect_the_minimum_distance():
     walls = np.asarray(params.walls)[np.asarray(states.layout)]
     bg = np.asarray(states.background_pos)
     assert not walls[np.arange(500)[:, None], bg[..., 0], bg[..., 1]].any()
+
+
+def test_background_placement_on_a_crowded_map_with_fixed_agents():
+    # 7 free cells for start, goal, 2 fixed and 3 sampled agents: every cell is taken, none twice
+    env, params = maze.from_ascii(["#B.#", "B..#", "..##"], num_background_agents=5)
+    _, states = jax.vmap(env.reset, (0, None))(jax.random.split(jax.random.PRNGKey(2), 300), params)
+    cells = np.concatenate([states.agent_pos[:, None], states.goal[:, None], states.background_pos], axis=1)
+    flat = np.asarray(cells[..., 0] * 4 + cells[..., 1])
+    assert all(len(set(row)) == 7 for row in flat)
+    assert (np.asarray(states.background_pos[:, 0]) == [0, 1]).all()
+    assert (np.asarray(states.background_pos[:, 1]) == [1, 0]).all()

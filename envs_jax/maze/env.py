@@ -41,8 +41,8 @@ class MazeEnv(Environment):
       num_background_agents: N agents moving under POGEMA's `soft` rule (Hard: 8).
       obs_radius: r; the local observation is (2, 2r + 1, 2r + 1).
       path_length: planned-path cells drawn into the observation (default 4r).
-      planner_sweeps: Bellman-Ford sweeps of the cost-aware planner (default 2(2r + 1) with
-        background agents, 0 without: the static BFS field is then exact).
+      planner_sweeps: with background agents, 0 (default) plans by one-step deviation from the static
+        path, k > 0 by k Bellman-Ford sweeps over the window (see `planner`).
     """
 
     def __init__(
@@ -64,8 +64,9 @@ class MazeEnv(Environment):
         self.path_length = 4 * obs_radius if path_length is None else path_length
         if self.path_length < 2:
             raise ValueError(f"path_length must be >= 2, got {self.path_length}")
-        default_sweeps = obs_radius + 1 if num_background_agents else 0
-        self.planner_sweeps = default_sweeps if planner_sweeps is None else planner_sweeps
+        self.planner_sweeps = 0 if planner_sweeps is None else planner_sweeps
+        if self.planner_sweeps < 0:
+            raise ValueError(f"planner_sweeps must be >= 0, got {self.planner_sweeps}")
 
     @property
     def obs_size(self) -> int:
@@ -97,13 +98,13 @@ class MazeEnv(Environment):
     def reset_env(self, key: jax.Array, params: EnvParams) -> tuple[dict, EnvState]:
         num_bg = self.num_background_agents
         # one threefry call for every draw of the reset (cheap enough to run on every auto-reset)
-        bits = jax.random.bits(key, (3 + 2 * num_bg,), jnp.uint32)
+        bits = jax.random.bits(key, (5 + num_bg,), jnp.uint32)
         layout = (bits[0] % params.walls.shape[0]).astype(jnp.int32)
         start_index = params.start_cells[layout, bits[1] % params.start_count[layout]].astype(jnp.int32)
         goal_index = params.goal_cells[layout, start_index, bits[2] % params.goal_count[layout, start_index]]
         start = jnp.where(params.fixed_start >= 0, params.fixed_start, self._cell_pos(start_index))
         goal = jnp.where(params.fixed_goal >= 0, params.fixed_goal, self._cell_pos(goal_index.astype(jnp.int32)))
-        background = self._place_background(bits[3 : 3 + num_bg], layout, start, goal, params)
+        background = self._place_background(bits[3:5], layout, start, goal, params)
         state = EnvState(
             layout=layout,
             agent_pos=start,
@@ -119,7 +120,7 @@ class MazeEnv(Environment):
             waypoints_reached=jnp.int32(0),
             episode_return=jnp.float32(0.0),
             background_pos=background,
-            background_goal=self._sample_background_goals(bits[3 + num_bg :], layout, background, params),
+            background_goal=self._sample_background_goals(bits[5:], layout, background, params),
             background_moved=jnp.ones((num_bg,), bool),
         )
         obs, waypoints = self._observe(state, params)
@@ -129,20 +130,29 @@ class MazeEnv(Environment):
         return jnp.stack([index // self.width, index % self.width]).astype(jnp.int32)
 
     def _place_background(self, bits, layout, start, goal, params) -> jax.Array:
-        """N distinct free cells, none on the start or goal: a uniform draw, then linear probing through
-        the layout's free-cell list to the first cell still untaken (fixed starts from 'B' win)."""
+        """N distinct free cells off the start, the goal and the fixed ('B') starts.
+
+        A window of 2N + 2 consecutive entries of one of the layout's precomputed random permutations
+        of its free cells (both picked at random) holds at least N cells that are none of those 2 + N
+        cells; the first N of them, in order, are taken. Two draws instead of a draw per agent.
+        """
         num_bg = self.num_background_agents
-        taken = jnp.concatenate([start[None], goal[None], jnp.full((num_bg, 2), -1, jnp.int32)])
+        if num_bg == 0:
+            return jnp.zeros((0, 2), jnp.int32)
+        num_perms, free_max = params.free_permutations.shape[1:]
         free_count = params.free_count[layout]
-        probes = jnp.arange(num_bg + 3)
-        for i in range(num_bg):
-            cells = params.component_cells[layout, (bits[i] % free_count + probes) % free_count].astype(jnp.int32)
-            candidates = jnp.stack([cells // self.width, cells % self.width], axis=-1)
-            clash = jnp.any(jnp.all(candidates[:, None, :] == taken[None, :, :], axis=-1), axis=-1)
-            chosen = candidates[jnp.argmin(clash)]
-            fixed = params.background_starts[i]
-            taken = taken.at[2 + i].set(jnp.where(fixed >= 0, fixed, chosen))
-        return taken[2:]
+        window = (bits[1] % free_count + jnp.arange(2 * num_bg + 2)) % free_count
+        cells = params.free_permutations[layout, bits[0] % num_perms, window].astype(jnp.int32)
+        fixed = params.background_starts
+        banned = jnp.concatenate([start[None], goal[None], fixed]) @ jnp.array([self.width, 1])
+        # on a map with fewer than 2N + 2 free cells the window wraps: keep each cell's first copy only
+        repeated = jnp.any(jnp.tril(cells[:, None] == cells[None, :], k=-1), axis=1)
+        excluded = jnp.any(cells[:, None] == banned[None, :], axis=1) | repeated
+        sampled = fixed[:, 0] < 0
+        rank = jnp.cumsum(sampled) - 1  # the k-th sampled agent takes the k-th valid cell
+        chosen = cells[jnp.argsort(excluded, stable=True)[jnp.maximum(rank, 0)]]
+        chosen = jnp.stack([chosen // self.width, chosen % self.width], axis=-1)
+        return jnp.where(sampled[:, None], chosen, fixed).astype(jnp.int32)
 
     def _sample_background_goals(self, bits, layout, positions, params) -> jax.Array:
         """A uniform cell of each agent's own component other than its cell (Learn-to-Follow's lifelong goals)."""

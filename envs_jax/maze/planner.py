@@ -1,14 +1,20 @@
 """The heuristic path decider that supplies waypoints (Learn-to-Follow's planner, paper Sec. IV-A).
 
-Replanned at every observation. Two cases, chosen by the env's static shape:
-  * no background agents (Easy, Medium): the static shortest path, read off the precomputed next-hop
-    table (exact BFS; ties go to the first direction of up, down, left, right);
-  * background agents (Hard): a cost-aware plan in the agent's window. Entering a cell held by a
-    background agent the agent can see costs `agent_path_cost` extra, as Learn-to-Follow adds the
-    count of observed agents to a cell's cost. The distance-to-goal field starts from the static BFS
-    distances (a lower bound) and `sweeps` rounds of Bellman-Ford relaxation raise it inside the
-    (2r + 3)^2 window (the observation window plus a ring that keeps static values); the path is the
-    greedy descent of that field. Beyond the window the plan follows the static shortest path.
+Replanned at every observation; ties always go to the first direction of up, down, left, right.
+  * No background agents (Easy, Medium): the static shortest path, read off the precomputed next-hop
+    table (exact BFS).
+  * Background agents (Hard): entering a cell held by a background agent the agent can see costs
+    `agent_path_cost` extra, as Learn-to-Follow adds the count of observed agents to a cell's cost.
+    Two planners, chosen by the env's `planner_sweeps`:
+      - 0 (default), "one-step deviation": for each free neighbour n, the candidate path is n followed
+        by n's static shortest path; its cost is its length plus `agent_path_cost` per visible agent on
+        it. The cheapest candidate is the plan. Replanning every step lets the agent take a detour when
+        it reaches the branching cell. Exact among paths that leave the static route at most at the
+        first step; 4 gather chains, cheap enough for thousands of envs.
+      - k > 0, "window Bellman-Ford": the distance-to-goal field of the (2r + 3)^2 window starts from
+        the static BFS distances (a lower bound) and k relaxation sweeps raise it towards the
+        cost-aware distances; the plan is the greedy descent of the field. Closer to Learn-to-Follow's
+        A*, about 10x slower at k = 2r + 2.
     Documented simplifications against Learn-to-Follow: the agent cost is what is seen now (not
     accumulated since the goal was set), and there is no static centrality penalty.
 """
@@ -99,13 +105,43 @@ def window_path(field, cost, pos, goal, radius: int, path_length: int) -> jax.Ar
     return jnp.stack(cells) - (radius + 1) + pos
 
 
+def deviation_path(params, layout, pos, goal, background_pos, radius: int, path_length: int) -> jax.Array:
+    """int32[path_length + 1, 2]: the one-step-deviation plan (see the module docstring)."""
+    height, width = params.walls.shape[1:]
+    goal_cell = goal[0] * width + goal[1]
+    first = pos[None, :] + DIRECTIONS  # (4, 2)
+    inside = (first[:, 0] >= 0) & (first[:, 0] < height) & (first[:, 1] >= 0) & (first[:, 1] < width)
+    first = jnp.clip(first, 0, jnp.array([height - 1, width - 1]))
+    cell = first[:, 0] * width + first[:, 1]
+    cells = [cell]
+    for _ in range(path_length - 1):
+        cell = params.next_hop[layout, goal_cell, cell].astype(jnp.int32)
+        cells.append(cell)
+    cells = jnp.stack(cells)  # (P, 4): candidate paths, one per first move
+    visible = jnp.all(jnp.abs(background_pos - pos) <= radius, axis=-1)
+    agent_cells = jnp.where(visible, background_pos[:, 0] * width + background_pos[:, 1], -1)
+    agents_on = jnp.sum(cells[..., None] == agent_cells, axis=-1)  # (P, 4)
+    # a path that reached the goal repeats it: count the goal once
+    counted = jnp.concatenate([jnp.ones((1, 4), bool), cells[:-1] != goal_cell], axis=0)
+    length = 1 + params.distance[layout, goal_cell, cells[0]].astype(jnp.float32)
+    enterable = inside & ~params.walls[layout, first[:, 0], first[:, 1]] & (length < UNREACHABLE)
+    score = jnp.where(enterable, length + params.agent_path_cost * jnp.sum(agents_on * counted, axis=0), INFINITE_COST)
+    best = jnp.argmin(score)
+    stay = jnp.all(pos == goal) | (score[best] >= INFINITE_COST)
+    chosen = jnp.where(stay, pos[0] * width + pos[1], cells[:, best])
+    path = jnp.concatenate([(pos[0] * width + pos[1])[None], chosen])
+    return jnp.stack([path // width, path % width], axis=-1).astype(jnp.int32)
+
+
 def plan_path(params, layout, pos, goal, background_pos, radius: int, path_length: int, sweeps: int) -> jax.Array:
     """The planned path from pos: int32[path_length + 1, 2], path[0] = pos.
 
-    Waypoints are path[1] (and path[2] for a Boost's second sub-move). With no background agents or
-    sweeps = 0 this is the static shortest path.
+    Waypoints are path[1] (and path[2] for a Boost's second sub-move). Without background agents this
+    is the static shortest path; with them, `sweeps` picks the planner (module docstring).
     """
-    if background_pos.shape[0] == 0 or sweeps == 0:
+    if background_pos.shape[0] == 0:
         return static_path(params, layout, pos, goal, path_length)
+    if sweeps == 0:
+        return deviation_path(params, layout, pos, goal, background_pos, radius, path_length)
     field, cost = window_field(params, layout, pos, goal, background_pos, radius, sweeps)
     return window_path(field, cost, pos, goal, radius, path_length)

@@ -12,6 +12,8 @@ from envs_jax.maze.types import EnvParams
 # outside the map reads -2 so a policy can tell an impassable edge from a wall Penetration can enter.
 FREE_VALUE, WALL_VALUE, OUTSIDE_VALUE, PATH_VALUE = 0.0, -1.0, -2.0, 1.0
 
+NUM_PERMUTATIONS = 64  # random free-cell orders per layout for placing background agents
+
 # EnvParams fields built here from the layouts; every other field is a user-settable option.
 TABLE_FIELDS = (
     "walls",
@@ -29,6 +31,7 @@ TABLE_FIELDS = (
     "component_offset",
     "component_size",
     "free_count",
+    "free_permutations",
     "fixed_start",
     "fixed_goal",
     "background_starts",
@@ -165,6 +168,13 @@ def build_params(
     start_cells, start_count = _padded_lists(start_ok)
     goal_cells, goal_count = _padded_lists(np.swapaxes(pair_ok, 1, 2))
     comp = [_component_tables(w) for w in walls]
+    # fixed seed: the same params on every machine; 64 orders x any rotation gives varied placements
+    rng = np.random.default_rng(20_240_601)
+    permutations = np.zeros((num_layouts, NUM_PERMUTATIONS, cells), dtype=np.int16)
+    for index in range(num_layouts):
+        free_cells = np.flatnonzero(free[index])
+        for k in range(NUM_PERMUTATIONS):
+            permutations[index, k, : free_cells.size] = rng.permutation(free_cells)
 
     base = np.where(walls, WALL_VALUE, FREE_VALUE).astype(np.float32)
     r = obs_radius
@@ -205,6 +215,7 @@ def build_params(
         component_offset=jnp.asarray(np.stack([c[1] for c in comp])),
         component_size=jnp.asarray(np.stack([c[2] for c in comp])),
         free_count=jnp.asarray(free_count),
+        free_permutations=jnp.asarray(permutations),
         fixed_start=as_pos(fixed_start),
         fixed_goal=as_pos(fixed_goal),
         background_starts=jnp.asarray(bg_starts),

@@ -34,6 +34,7 @@ class EnvParams:
     component_offset: jax.Array  # int32[L, C]: where a cell's component starts in component_cells
     component_size: jax.Array  # int32[L, C]: size of a cell's component (0 on walls)
     free_count: jax.Array  # int32[L]: free cells per layout (denominator of occupancy coverage)
+    free_permutations: jax.Array  # int16[L, R, C]: R fixed random orders of each layout's free cells, padded
     fixed_start: jax.Array  # int32[2]: the start of every episode, or (-1, -1) to sample one
     fixed_goal: jax.Array  # int32[2]: the goal of every episode, or (-1, -1) to sample one
     background_starts: jax.Array  # int32[N, 2]: fixed background starts, rows of -1 are sampled
@@ -41,7 +42,7 @@ class EnvParams:
     option_budget: int = 2  # uses of each of Penetration and Boost per episode
     option_duration: int = 2  # steps an activation lasts (the step it is chosen and the next)
     goal_reward: float = 1.0  # sparse reward on reaching the goal
-    step_penalty: float = 0.01  # subtracted every step
+    step_penalty: float = 0.02  # subtracted every step (above the waypoint reward: shorter in time pays)
     waypoint_reward: float = 0.01  # per sub-move onto the planner's next cell (Learn-to-Follow's 0.01)
     collision_penalty: float = 0.01  # per failed sub-move (wall, map edge or an agent in the way)
     penetration_cost: float = 0.02  # per Penetration activation
