@@ -10,7 +10,9 @@ Replanned at every observation; ties always go to the first direction of up, dow
         by n's static shortest path; its cost is its length plus `agent_path_cost` per visible agent on
         it. The cheapest candidate is the plan. Replanning every step lets the agent take a detour when
         it reaches the branching cell. Exact among paths that leave the static route at most at the
-        first step; 4 gather chains, cheap enough for thousands of envs.
+        first step; 4 gather chains, cheap enough for thousands of envs. On a grid any other route
+        from a neighbour is at least 2 steps longer (parity), so in effect it prefers, among the
+        shortest routes, one without visible agents, and otherwise goes through them.
       - k > 0, "window Bellman-Ford": the distance-to-goal field of the (2r + 3)^2 window starts from
         the static BFS distances (a lower bound) and k relaxation sweeps raise it towards the
         cost-aware distances; the plan is the greedy descent of the field. Closer to Learn-to-Follow's
