@@ -44,7 +44,7 @@ TARGET_RATIO = {"easy": 30.0, "medium": 30.0, "hard": 100.0}  # the issue's spee
 MIN_CALL_S = 0.5  # least wall time of one timed call
 # Rough env-steps/s on a 2-core CPU at (1, 256, >= 4096) envs, only to pick S; a call that still runs
 # short is recompiled longer.
-GUESS_RATE = {"easy": (8e4, 1.3e6, 1.7e6), "medium": (6e4, 9e5, 1.0e6), "hard": (1e4, 1e5, 2e5)}
+GUESS_RATE = {"easy": (8e4, 1.3e6, 2.0e6), "medium": (6e4, 9e5, 1.3e6), "hard": (1e4, 1e5, 2e5)}
 
 
 def parse_args() -> argparse.Namespace:

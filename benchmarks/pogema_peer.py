@@ -12,8 +12,9 @@ builds a fresh `GridConfig` + `pogema_v0` on a random layout with explicit agent
 with numpy (POGEMA's own placement runs a pure-Python BFS per reset and would dominate), so the reset
 cost counts like the JAX side's auto-reset. Background agents start on distinct free cells off agent
 0's start and goal, with any other free cell as target. An episode ends when agent 0 reaches its
-target or at the horizon, as in the JAX env. With --background N, agents 1..N are POGEMA's `BatchAStarAgent` on
-POMAPF observations and the A* time counts; agent 0 takes uniform random actions (of POGEMA's 5).
+target or at the horizon, as in the JAX env. With --background N, agents 1..N are POGEMA's
+`BatchAStarAgent` on POMAPF observations and the A* time counts; agent 0 takes uniform random actions
+(of POGEMA's 5).
 """
 
 from __future__ import annotations
