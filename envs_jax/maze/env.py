@@ -149,8 +149,10 @@ class MazeEnv(Environment):
         repeated = jnp.any(jnp.tril(cells[:, None] == cells[None, :], k=-1), axis=1)
         excluded = jnp.any(cells[:, None] == banned[None, :], axis=1) | repeated
         sampled = fixed[:, 0] < 0
-        rank = jnp.cumsum(sampled) - 1  # the k-th sampled agent takes the k-th valid cell
-        chosen = cells[jnp.argsort(excluded, stable=True)[jnp.maximum(rank, 0)]]
+        rank = jnp.cumsum(sampled)  # the k-th sampled agent takes the k-th valid cell (no sort: slow on CPU)
+        valid = ~excluded
+        kth = (jnp.cumsum(valid)[None, :] == rank[:, None]) & valid[None, :]
+        chosen = cells[jnp.argmax(kth, axis=1)]
         chosen = jnp.stack([chosen // self.width, chosen % self.width], axis=-1)
         return jnp.where(sampled[:, None], chosen, fixed).astype(jnp.int32)
 
