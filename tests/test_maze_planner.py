@@ -69,7 +69,7 @@ def test_window_bellman_ford_matches_a_dijkstra_reference():
     env, params = maze.make("hard", planner_sweeps=121)
     _, states = jax.vmap(env.reset, (0, None))(jax.random.split(jax.random.PRNGKey(1), 8), params)
     for k in range(8):
-        state = jax.tree.map(lambda x: x[k], states)
+        state = jax.tree.map(lambda x, k=k: x[k], states)
         field, cost = planner.window_field(
             params, state.layout, state.agent_pos, state.goal, state.background_pos, 5, 121
         )
