@@ -205,3 +205,16 @@ def test_background_placement_on_a_crowded_map_with_fixed_agents():
     assert all(len(set(row)) == 7 for row in flat)
     assert (np.asarray(states.background_pos[:, 0]) == [0, 1]).all()
     assert (np.asarray(states.background_pos[:, 1]) == [1, 0]).all()
+
+
+def test_long_random_rollout_stays_finite_and_on_free_or_penetrated_cells():
+    env, params = maze.make("hard", split="test")
+    obs, reward, terminated, truncated, info, agent_pos = random_rollout(env, params, jax.random.PRNGKey(7), 64, 1000)
+    assert np.isfinite(np.asarray(reward)).all() and np.isfinite(np.asarray(obs["vector"])).all()
+    assert np.asarray(terminated | truncated).sum() >= 64 * 9  # many auto-resets happened
+    vector = np.asarray(obs["vector"])
+    assert (np.abs(vector) <= 1.0).all()
+    # the agent is only ever inside a wall while a Penetration is active
+    inside_wall = vector[..., maze.VECTOR_FEATURES.index("inside_wall")] == 1.0
+    active = vector[..., maze.VECTOR_FEATURES.index("penetration_active")] == 1.0
+    assert (~inside_wall | active).all()
