@@ -54,13 +54,16 @@ def test_an_agent_out_of_sight_does_not_change_the_plan():
     assert first_waypoint(rows, obs_radius=5, num_background_agents=1)[0] == (1, 0)
 
 
-def test_deviation_plan_equals_the_static_path_without_visible_agents():
+def test_deviation_plan_equals_the_static_plan_without_visible_agents():
     env, params = maze.make("hard")
-    _, states = jax.vmap(env.reset, (0, None))(jax.random.split(jax.random.PRNGKey(0), 256), params)
-    far = jnp.full((256, 8, 2), -100, jnp.int32)  # background agents moved out of sight
-    plan = jax.vmap(lambda s, bg: planner.deviation_path(params, s.layout, s.agent_pos, s.goal, bg, 5, 20))
-    static = jax.vmap(lambda s: planner.static_path(params, s.layout, s.agent_pos, s.goal, 20))
-    np.testing.assert_array_equal(np.asarray(plan(states, far)), np.asarray(static(states)))
+    _, static_params = maze.make("hard", num_background_agents=0)  # the same layouts, 20-step drawings
+    _, states = jax.vmap(env.reset, (0, None))(jax.random.split(jax.random.PRNGKey(0), 512), params)
+    far = jnp.full((512, 8, 2), -100, jnp.int32)  # background agents out of sight
+    deviation = jax.vmap(lambda s, bg: planner.deviation_plan(params, s.layout, s.agent_pos, s.goal, bg, 5))
+    static = jax.vmap(lambda s: planner.static_plan(static_params, s.layout, s.agent_pos, s.goal, 5))
+    (waypoints, drawing), (static_waypoints, static_drawing) = deviation(states, far), static(states)
+    np.testing.assert_array_equal(np.asarray(waypoints), np.asarray(static_waypoints))
+    np.testing.assert_array_equal(np.asarray(drawing), np.asarray(static_drawing))
 
 
 def test_window_bellman_ford_matches_a_dijkstra_reference():

@@ -67,6 +67,7 @@ def from_walls(
         walls,
         obs_radius=env.obs_radius,
         path_length=env.path_length,
+        planner_sweeps=env.planner_sweeps,
         min_start_goal_distance=min_start_goal_distance,
         num_background_agents=num_background_agents,
         fixed_start=start,

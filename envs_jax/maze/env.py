@@ -144,7 +144,8 @@ class MazeEnv(Environment):
         window = (bits[1] % free_count + jnp.arange(2 * num_bg + 2)) % free_count
         cells = params.free_permutations[layout, bits[0] % num_perms, window].astype(jnp.int32)
         fixed = params.background_starts
-        banned = jnp.concatenate([start[None], goal[None], fixed]) @ jnp.array([self.width, 1])
+        banned = jnp.concatenate([start[None], goal[None], fixed])
+        banned = banned[:, 0] * self.width + banned[:, 1]
         # on a map with fewer than 2N + 2 free cells the window wraps: keep each cell's first copy only
         repeated = jnp.any(jnp.tril(cells[:, None] == cells[None, :], k=-1), axis=1)
         excluded = jnp.any(cells[:, None] == banned[None, :], axis=1) | repeated
@@ -311,29 +312,10 @@ class MazeEnv(Environment):
         pos = state.agent_pos
         # local_base is padded by r, so the window of map cell (row, col) starts at padded (row, col)
         walls_view = jax.lax.dynamic_slice(params.local_base, (state.layout, pos[0], pos[1]), (1, m, m))[0]
-        if self.num_background_agents == 0:
-            # static plan: waypoints from the next-hop table, the drawing from its precomputed bits
-            path = planner.static_path(params, state.layout, pos, state.goal, 2)
-            words = params.path_bits[state.layout, state.goal[0] * self.width + state.goal[1]]
-            words = words[pos[0] * self.width + pos[1]]
-            bits = (words[:, None] >> jnp.arange(32, dtype=jnp.uint32)[None, :]) & 1
-            on_path = bits.reshape(-1)[: m * m].reshape(m, m).astype(bool)
-            channel0 = jnp.where(on_path, tables.PATH_VALUE, walls_view)
-        else:
-            path = planner.plan_path(
-                params,
-                state.layout,
-                pos,
-                state.goal,
-                state.background_pos,
-                r,
-                self.path_length,
-                self.planner_sweeps,
-            )
-            rel = path - pos + r
-            in_window = jnp.all((rel >= 0) & (rel < m), axis=-1)
-            drawn = jnp.cumprod(in_window).astype(bool)  # Learn-to-Follow stops at the first cell outside
-            channel0 = walls_view.at[jnp.where(drawn, rel[:, 0], m), rel[:, 1]].set(tables.PATH_VALUE, mode="drop")
+        waypoints, drawing = planner.plan(
+            params, state.layout, pos, state.goal, state.background_pos, r, self.path_length, self.planner_sweeps
+        )
+        channel0 = jnp.where(drawing, tables.PATH_VALUE, walls_view)
         bg_rel = state.background_pos - pos + r
         seen = jnp.all((bg_rel >= 0) & (bg_rel < m), axis=-1)
         channel1 = (
@@ -344,7 +326,7 @@ class MazeEnv(Environment):
         duration = jnp.maximum(params.option_duration, 1)
         vector = jnp.concatenate(
             [
-                to_axes(path[1] - pos),
+                to_axes(waypoints[0] - pos),
                 to_axes(state.goal - pos) / max(self.height, self.width),
                 state.option_budget / budget,
                 (state.option_timer > 0).astype(jnp.float32),
@@ -358,4 +340,4 @@ class MazeEnv(Environment):
             "vector": vector,
             "action_mask": self.action_mask(state, params),
         }
-        return obs, path[1:3]
+        return obs, waypoints

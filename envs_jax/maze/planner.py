@@ -32,17 +32,64 @@ from envs_jax.maze.layouts import UNREACHABLE
 INFINITE_COST = 1.0e6
 
 
-def static_path(params, layout: jax.Array, pos: jax.Array, goal: jax.Array, path_length: int) -> jax.Array:
-    """int32[path_length + 1, 2]: pos, then the next cells of the static shortest path (the goal repeats)."""
+def _cells_to_pos(cells: jax.Array, width: int) -> jax.Array:
+    return jnp.stack([cells // width, cells % width], axis=-1).astype(jnp.int32)
+
+
+def _bits_to_mask(words: jax.Array, size: int) -> jax.Array:
+    """uint32[..., K] words of a drawing -> bool[..., size, size] (bit i * size + j is cell (i, j))."""
+    bits = (words[..., :, None] >> jnp.arange(32, dtype=jnp.uint32)) & 1
+    bits = bits.reshape(*words.shape[:-1], -1)[..., : size * size]
+    return bits.reshape(*words.shape[:-1], size, size).astype(bool)
+
+
+def static_plan(params, layout, pos, goal, radius: int) -> tuple[jax.Array, jax.Array]:
+    """The static shortest path: (int32[2, 2] waypoints path[1], path[2]; bool[m, m] drawing).
+
+    The drawing marks every cell of the path's first `path_length` steps that lies in the window,
+    read from the precomputed bits (`tables.path_window_bits`).
+    """
     width = params.walls.shape[2]
     goal_cell = goal[0] * width + goal[1]
     cell = pos[0] * width + pos[1]
-    cells = [cell]
-    for _ in range(path_length):  # unrolled: a chain of gathers is far cheaper than a scan here
-        cell = params.next_hop[layout, goal_cell, cell].astype(jnp.int32)
-        cells.append(cell)
-    cells = jnp.stack(cells)
-    return jnp.stack([cells // width, cells % width], axis=-1)
+    first = params.next_hop[layout, goal_cell, cell].astype(jnp.int32)
+    second = params.next_hop[layout, goal_cell, first].astype(jnp.int32)
+    drawing = _bits_to_mask(params.path_bits[layout, goal_cell, cell], 2 * radius + 3)[1:-1, 1:-1]
+    return _cells_to_pos(jnp.stack([first, second]), width), drawing
+
+
+def deviation_plan(params, layout, pos, goal, background_pos, radius: int) -> tuple[jax.Array, jax.Array]:
+    """The one-step-deviation plan (module docstring): (int32[2, 2] waypoints, bool[m, m] drawing).
+
+    Each first move n is scored by 1 + its static distance + `agent_path_cost` per visible background
+    agent on n's static path (its precomputed drawing around n). The drawing is the agent's cell plus
+    the chosen n's drawing shifted into the agent's window; without visible agents it is exactly the
+    static plan's.
+    """
+    height, width = params.walls.shape[1:]
+    m = 2 * radius + 1
+    goal_cell = goal[0] * width + goal[1]
+    first = pos[None, :] + DIRECTIONS  # (4, 2), one candidate per first move
+    inside = (first[:, 0] >= 0) & (first[:, 0] < height) & (first[:, 1] >= 0) & (first[:, 1] < width)
+    first = jnp.clip(first, 0, jnp.array([height - 1, width - 1]))
+    cells = first[:, 0] * width + first[:, 1]
+    drawings = _bits_to_mask(params.path_bits[layout, goal_cell, cells], m + 2)  # (4, m + 2, m + 2) around n
+    visible = jnp.all(jnp.abs(background_pos - pos) <= radius, axis=-1)
+    rel = background_pos[None, :, :] - first[:, None, :] + radius + 1  # (4, N, 2) in each candidate's window
+    rel = jnp.clip(rel, 0, m + 1)  # visible agents are at most r + 1 from n: never clipped
+    agents_on = drawings[jnp.arange(4)[:, None], rel[..., 0], rel[..., 1]] & visible[None, :]  # (4, N)
+    length = 1 + params.distance[layout, goal_cell, cells].astype(jnp.float32)
+    enterable = inside & ~params.walls[layout, first[:, 0], first[:, 1]] & (length < UNREACHABLE)
+    score = jnp.where(enterable, length + params.agent_path_cost * jnp.sum(agents_on, axis=1), INFINITE_COST)
+    best = jnp.argmin(score)  # first minimum: direction order breaks ties
+    stay = jnp.all(pos == goal) | (score[best] >= INFINITE_COST)
+    # the agent's window cell (i, j) is cell (i + 1 - d) of the window around n = pos + d
+    shifted = jnp.stack([drawings[best, 1 - dr : 1 - dr + m, 1 - dc : 1 - dc + m] for dr, dc in DIRECTIONS.tolist()])
+    centre = jnp.zeros((m, m), bool).at[radius, radius].set(True)
+    drawing = jnp.where(stay, centre, shifted[best] | centre)
+    second = params.next_hop[layout, goal_cell, cells[best]].astype(jnp.int32)
+    waypoints = jnp.stack([first[best], _cells_to_pos(second, width)])
+    return jnp.where(stay, pos[None, :], waypoints), drawing
 
 
 def window_field(params, layout, pos, goal, background_pos, radius: int, sweeps: int) -> tuple[jax.Array, jax.Array]:
@@ -107,43 +154,24 @@ def window_path(field, cost, pos, goal, radius: int, path_length: int) -> jax.Ar
     return jnp.stack(cells) - (radius + 1) + pos
 
 
-def deviation_path(params, layout, pos, goal, background_pos, radius: int, path_length: int) -> jax.Array:
-    """int32[path_length + 1, 2]: the one-step-deviation plan (see the module docstring)."""
-    height, width = params.walls.shape[1:]
-    goal_cell = goal[0] * width + goal[1]
-    first = pos[None, :] + DIRECTIONS  # (4, 2)
-    inside = (first[:, 0] >= 0) & (first[:, 0] < height) & (first[:, 1] >= 0) & (first[:, 1] < width)
-    first = jnp.clip(first, 0, jnp.array([height - 1, width - 1]))
-    cell = first[:, 0] * width + first[:, 1]
-    cells = [cell]
-    for _ in range(path_length - 1):
-        cell = params.next_hop[layout, goal_cell, cell].astype(jnp.int32)
-        cells.append(cell)
-    cells = jnp.stack(cells)  # (P, 4): candidate paths, one per first move
-    visible = jnp.all(jnp.abs(background_pos - pos) <= radius, axis=-1)
-    agent_cells = jnp.where(visible, background_pos[:, 0] * width + background_pos[:, 1], -1)
-    agents_on = jnp.sum(cells[..., None] == agent_cells, axis=-1)  # (P, 4)
-    # a path that reached the goal repeats it: count the goal once
-    counted = jnp.concatenate([jnp.ones((1, 4), bool), cells[:-1] != goal_cell], axis=0)
-    length = 1 + params.distance[layout, goal_cell, cells[0]].astype(jnp.float32)
-    enterable = inside & ~params.walls[layout, first[:, 0], first[:, 1]] & (length < UNREACHABLE)
-    score = jnp.where(enterable, length + params.agent_path_cost * jnp.sum(agents_on * counted, axis=0), INFINITE_COST)
-    best = jnp.argmin(score)
-    stay = jnp.all(pos == goal) | (score[best] >= INFINITE_COST)
-    chosen = jnp.where(stay, pos[0] * width + pos[1], cells[:, best])
-    path = jnp.concatenate([(pos[0] * width + pos[1])[None], chosen])
-    return jnp.stack([path // width, path % width], axis=-1).astype(jnp.int32)
+def draw_path(path: jax.Array, pos: jax.Array, radius: int) -> jax.Array:
+    """bool[m, m]: the cells of int32[P + 1, 2] path that lie in the window of pos."""
+    m = 2 * radius + 1
+    rel = path - pos + radius
+    inside = jnp.all((rel >= 0) & (rel < m), axis=-1)
+    return jnp.zeros((m, m), bool).at[jnp.where(inside, rel[:, 0], m), rel[:, 1]].set(True, mode="drop")
 
 
-def plan_path(params, layout, pos, goal, background_pos, radius: int, path_length: int, sweeps: int) -> jax.Array:
-    """The planned path from pos: int32[path_length + 1, 2], path[0] = pos.
+def plan(params, layout, pos, goal, background_pos, radius: int, path_length: int, sweeps: int):
+    """The planner of the env's shape: (int32[2, 2] waypoints path[1], path[2]; bool[m, m] drawing).
 
-    Waypoints are path[1] (and path[2] for a Boost's second sub-move). Without background agents this
-    is the static shortest path; with them, `sweeps` picks the planner (module docstring).
+    Without background agents the static plan; with them `sweeps` = 0 the one-step deviation plan and
+    k > 0 the window Bellman-Ford plan (module docstring).
     """
     if background_pos.shape[0] == 0:
-        return static_path(params, layout, pos, goal, path_length)
+        return static_plan(params, layout, pos, goal, radius)
     if sweeps == 0:
-        return deviation_path(params, layout, pos, goal, background_pos, radius, path_length)
+        return deviation_plan(params, layout, pos, goal, background_pos, radius)
     field, cost = window_field(params, layout, pos, goal, background_pos, radius, sweeps)
-    return window_path(field, cost, pos, goal, radius, path_length)
+    path = window_path(field, cost, pos, goal, radius, path_length)
+    return path[1:3], draw_path(path, pos, radius)

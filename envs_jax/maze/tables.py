@@ -59,26 +59,26 @@ def _component_tables(walls: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.nda
 
 
 def path_window_bits(next_hop: np.ndarray, width: int, radius: int, path_length: int) -> np.ndarray:
-    """uint32[C (goal), C (cell), ceil(m^2 / 32)]: the static path's cells in the m x m window, as bits.
+    """uint32[C (goal), C (cell), ceil(M^2 / 32)]: the static path's cells around each cell, as bits.
 
-    Bit i * m + j is set when window cell (i, j) is on the drawn path: the path from the cell, its
-    first `path_length` steps, up to the first cell outside the window (Learn-to-Follow's drawing).
-    Precomputed so the observation reads the drawing instead of walking the path every step.
+    M = 2r + 3: the observation window plus a ring, so the drawing of a neighbour's path can be
+    shifted into the agent's window. Bit i * M + j is set when window cell (i, j) is among the path's
+    first path_length + 1 cells (the cell itself, then path_length steps). Precomputed so the
+    observation reads the drawing instead of walking the path every step.
     """
-    m = 2 * radius + 1
+    size = 2 * radius + 3
     cells = next_hop.shape[0]
     goal = np.arange(cells)[:, None].repeat(cells, axis=1)
     source = np.arange(cells)[None, :].repeat(cells, axis=0)
     origin_r, origin_c = np.divmod(source, width)
-    words = np.zeros((cells, cells, (m * m + 31) // 32), dtype=np.uint32)
-    drawing = np.ones((cells, cells), dtype=bool)
+    words = np.zeros((cells, cells, (size * size + 31) // 32), dtype=np.uint32)
     cell = source
     for _ in range(path_length + 1):
         r, c = np.divmod(cell, width)
-        wr, wc = r - origin_r + radius, c - origin_c + radius
-        drawing &= (wr >= 0) & (wr < m) & (wc >= 0) & (wc < m)
-        goal_index, source_index = np.nonzero(drawing)  # one bit per (goal, source): no index repeats
-        bit = (wr * m + wc)[drawing]
+        wr, wc = r - origin_r + radius + 1, c - origin_c + radius + 1
+        inside = (wr >= 0) & (wr < size) & (wc >= 0) & (wc < size)
+        goal_index, source_index = np.nonzero(inside)  # one bit per (goal, source): no index repeats
+        bit = (wr * size + wc)[inside]
         words[goal_index, source_index, bit // 32] |= np.uint32(1) << (bit % 32).astype(np.uint32)
         cell = next_hop[goal, cell].astype(np.int64)
     return words
@@ -100,6 +100,7 @@ def build_params(
     walls: np.ndarray,
     obs_radius: int,
     path_length: int,
+    planner_sweeps: int,
     min_start_goal_distance: int,
     num_background_agents: int,
     fixed_start: tuple[int, int] | None = None,
@@ -188,13 +189,14 @@ def build_params(
         free_distance, [(0, 0), (0, 0), (r + 1, r + 1), (r + 1, r + 1)], constant_values=layouts.UNREACHABLE
     ).astype(np.int16)
     relocation = np.stack([relocation_table(w, num_background_agents + 1) for w in walls])
-    # the static drawing is only read without background agents (Hard plans around them each step)
+    # Hard's planner reads the drawing from the cell after the agent's, so one step fewer keeps the
+    # drawn length at path_length; with the Bellman-Ford planner the table is not read at all
+    drawn_steps = path_length - (1 if num_background_agents else 0)
     path_bits = np.stack(
-        [path_window_bits(h, width, r, path_length) for h in next_hop]
-        if num_background_agents == 0
+        [path_window_bits(h, width, r, drawn_steps) for h in next_hop]
+        if num_background_agents == 0 or planner_sweeps == 0
         else [np.zeros((1, 1, 1), np.uint32)] * num_layouts
     )
-
     bg_starts = np.full((num_background_agents, 2), -1, dtype=np.int32)
     for i, cell in enumerate(background_starts):
         bg_starts[i] = cell

@@ -25,7 +25,7 @@ class EnvParams:
     next_hop: jax.Array  # int16[L, C (goal), C (cell)]: next cell of the planner's static path
     distance_padded: jax.Array  # int16[L, C, H + 2r + 2, W + 2r + 2]: distance on free cells only, padded
     relocation_cells: jax.Array  # int16[L, C, N + 1]: nearest free cells of each cell, nearest first
-    path_bits: jax.Array  # uint32[L, C (goal), C (cell), ceil(m^2/32)]: static path drawing (N = 0 only)
+    path_bits: jax.Array  # uint32[L, C (goal), C (cell), ceil((m + 2)^2 / 32)]: static path drawings
     start_cells: jax.Array  # int16[L, C]: cells with a goal at >= min distance, padded with the first one
     start_count: jax.Array  # int32[L]
     goal_cells: jax.Array  # int16[L, C (start), C]: valid goals of each start, padded
