@@ -35,6 +35,9 @@ class Environment:
         pick = lambda fresh, old: jnp.where(done, fresh, old)  # noqa: E731
         state_out = jax.tree.map(pick, state_reset, state_next)
         obs_out = jax.tree.map(pick, obs_reset, obs)
+        # keep both observations materialized: when a caller leaves final_obs unused, XLA:CPU otherwise
+        # fuses the observation into the select and runs slower (measured: Hard env steps/s x1.25)
+        obs_out, obs = jax.lax.optimization_barrier((obs_out, obs))
         info = {**info, "final_obs": obs}
         return obs_out, state_out, reward, terminated, truncated, info
 
