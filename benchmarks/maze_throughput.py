@@ -1,7 +1,7 @@
 """Throughput and memory of the pure-JAX maze against POGEMA 1.4.0 on the same maps.
 
-    /work/venv/bin/python benchmarks/maze_throughput.py [--quick] [--difficulties easy medium hard]
-        [--num-envs 1 256 4096 16384] [--pogema-python /work/pogema_venv/bin/python]
+    python benchmarks/maze_throughput.py [--quick] [--difficulties easy medium hard]
+        [--num-envs 1 256 4096 16384] [--pogema-python pogema_venv/bin/python]
         [--out benchmarks/results/maze_throughput.json]
 
 JAX: one jitted `lax.scan` of S vmapped `env.step`s (auto-reset included) under uniform random hybrid
@@ -47,13 +47,22 @@ MIN_CALL_S = 0.5  # least wall time of one timed call
 GUESS_RATE = {"easy": (8e4, 1.3e6, 2.0e6), "medium": (6e4, 9e5, 1.3e6), "hard": (1e4, 1e5, 2e5)}
 
 
+def _default_pogema_python() -> str:
+    """The first of <repo>/pogema_venv and ../pogema_venv (next to the checkout) that exists."""
+    for venv in (ROOT.parent / "pogema_venv", ROOT.parent.parent / "pogema_venv"):
+        if (venv / "bin" / "python").exists():
+            return str(venv / "bin" / "python")
+    return str(ROOT.parent / "pogema_venv" / "bin" / "python")
+
+
 def parse_args() -> argparse.Namespace:
     """Command line (see the module docstring)."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="4096 envs only, fewer repetitions")
     parser.add_argument("--difficulties", nargs="+", default=["easy", "medium", "hard"], choices=list(TARGET_RATIO))
     parser.add_argument("--num-envs", nargs="+", type=int, default=[1, 256, 4096, 16384])
-    parser.add_argument("--pogema-python", default="/work/pogema_venv/bin/python")
+    # pogema 1.4.0 pins numpy < 2, so it lives in a venv of its own (benchmarks/README.md says how)
+    parser.add_argument("--pogema-python", default=os.environ.get("POGEMA_PYTHON", _default_pogema_python()))
     parser.add_argument("--out", default=str(ROOT / "results" / "maze_throughput.json"))
     parser.add_argument("--rss-child", nargs=3, metavar=("DIFFICULTY", "NUM_ENVS", "REPS"), help=argparse.SUPPRESS)
     args = parser.parse_args()
@@ -207,6 +216,11 @@ def bench_jax_fresh(difficulty: str, num_envs: int, reps: int) -> dict:
 
 def bench_pogema(difficulty: str, args, tmp: pathlib.Path) -> dict:
     """Run the peer in the pogema venv on the same layouts; its JSON summary."""
+    if not pathlib.Path(args.pogema_python).exists():
+        raise SystemExit(
+            f"no POGEMA python at {args.pogema_python}: create it with `python -m venv pogema_venv && "
+            "pogema_venv/bin/pip install pogema==1.4.0`, or pass --pogema-python / set POGEMA_PYTHON"
+        )
     path = tmp / f"{difficulty}.npz"
     dump_layouts(difficulty, path)
     background = layouts.DIFFICULTIES[difficulty].num_background_agents
