@@ -3,7 +3,7 @@
 Runs INSIDE the pogema venv (pogema 1.4.0 pins numpy<2, which JAX cannot use), so it imports neither
 JAX nor the project:
 
-    /work/pogema_venv/bin/python benchmarks/pogema_peer.py --layouts layouts.npz [--background 8]
+    pogema_venv/bin/python benchmarks/pogema_peer.py --layouts layouts.npz [--background 8]
 
 --layouts is an .npz the JAX side dumped from its own layouts, so both sides run on the same maps and
 task distribution: `walls` bool[L, H, W] (True = wall) and `pairs` bool[L, C, C] (start cell, goal

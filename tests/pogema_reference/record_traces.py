@@ -2,7 +2,7 @@
 
 Run it with the side venv, not the project venv: pogema 1.4.0 pins numpy<2, which JAX cannot use.
 
-    cd /work/main && /work/pogema_venv/bin/python tests/pogema_reference/record_traces.py
+    pogema_venv/bin/python tests/pogema_reference/record_traces.py   (from the repository root)
 
 It writes tests/pogema_reference/traces.npz (int8/int16 and fixed-width unicode arrays, no pickles) and
 prints how often the recorded steps hit each kind of conflict. CI never runs this: the test only reads
