@@ -32,6 +32,17 @@ def heading_to_direction(heading: jax.Array) -> jax.Array:
     return jnp.where(jnp.abs(x) >= jnp.abs(y), horizontal, vertical).astype(jnp.int32)
 
 
+def cell_to_pos(cell: jax.Array, width: int) -> jax.Array:
+    """int32[..., 2] (row, col) of flat cell indices int[...] (row-major)."""
+    cell = jnp.asarray(cell, jnp.int32)
+    return jnp.stack([cell // width, cell % width], axis=-1)
+
+
+def pos_to_cell(pos: jax.Array, width: int) -> jax.Array:
+    """Flat row-major cell indices int32[...] of int32[..., 2] positions."""
+    return pos[..., 0] * width + pos[..., 1]
+
+
 def inside_map(pos: jax.Array, height: int, width: int) -> jax.Array:
     """bool[...] for int32[..., 2] positions."""
     return (pos[..., 0] >= 0) & (pos[..., 0] < height) & (pos[..., 1] >= 0) & (pos[..., 1] < width)

@@ -102,8 +102,8 @@ class MazeEnv(Environment):
         layout = (bits[0] % params.walls.shape[0]).astype(jnp.int32)
         start_index = params.start_cells[layout, bits[1] % params.start_count[layout]].astype(jnp.int32)
         goal_index = params.goal_cells[layout, start_index, bits[2] % params.goal_count[layout, start_index]]
-        start = jnp.where(params.fixed_start >= 0, params.fixed_start, self._cell_pos(start_index))
-        goal = jnp.where(params.fixed_goal >= 0, params.fixed_goal, self._cell_pos(goal_index.astype(jnp.int32)))
+        start = jnp.where(params.fixed_start >= 0, params.fixed_start, dynamics.cell_to_pos(start_index, self.width))
+        goal = jnp.where(params.fixed_goal >= 0, params.fixed_goal, dynamics.cell_to_pos(goal_index, self.width))
         background = self._place_background(bits[3:5], layout, start, goal, params)
         state = EnvState(
             layout=layout,
@@ -126,9 +126,6 @@ class MazeEnv(Environment):
         obs, waypoints = self._observe(state, params)
         return obs, state.replace(waypoints=waypoints)
 
-    def _cell_pos(self, index: jax.Array) -> jax.Array:
-        return jnp.stack([index // self.width, index % self.width]).astype(jnp.int32)
-
     def _place_background(self, bits, layout, start, goal, params) -> jax.Array:
         """N distinct free cells off the start, the goal and the fixed ('B') starts.
 
@@ -139,13 +136,12 @@ class MazeEnv(Environment):
         num_bg = self.num_background_agents
         if num_bg == 0:
             return jnp.zeros((0, 2), jnp.int32)
-        num_perms, free_max = params.free_permutations.shape[1:]
+        num_perms = params.free_permutations.shape[1]
         free_count = params.free_count[layout]
         window = (bits[1] % free_count + jnp.arange(2 * num_bg + 2)) % free_count
         cells = params.free_permutations[layout, bits[0] % num_perms, window].astype(jnp.int32)
         fixed = params.background_starts
-        banned = jnp.concatenate([start[None], goal[None], fixed])
-        banned = banned[:, 0] * self.width + banned[:, 1]
+        banned = dynamics.pos_to_cell(jnp.concatenate([start[None], goal[None], fixed]), self.width)
         # on a map with fewer than 2N + 2 free cells the window wraps: keep each cell's first copy only
         repeated = jnp.any(jnp.tril(cells[:, None] == cells[None, :], k=-1), axis=1)
         excluded = jnp.any(cells[:, None] == banned[None, :], axis=1) | repeated
@@ -153,20 +149,19 @@ class MazeEnv(Environment):
         rank = jnp.cumsum(sampled)  # the k-th sampled agent takes the k-th valid cell (no sort: slow on CPU)
         valid = ~excluded
         kth = (jnp.cumsum(valid)[None, :] == rank[:, None]) & valid[None, :]
-        chosen = cells[jnp.argmax(kth, axis=1)]
-        chosen = jnp.stack([chosen // self.width, chosen % self.width], axis=-1)
+        chosen = dynamics.cell_to_pos(cells[jnp.argmax(kth, axis=1)], self.width)
         return jnp.where(sampled[:, None], chosen, fixed).astype(jnp.int32)
 
     def _sample_background_goals(self, bits, layout, positions, params) -> jax.Array:
         """A uniform cell of each agent's own component other than its cell (Learn-to-Follow's lifelong goals)."""
-        cell = positions[:, 0] * self.width + positions[:, 1]
+        cell = dynamics.pos_to_cell(positions, self.width)
         size = params.component_size[layout, cell]
         offset = params.component_offset[layout, cell]
         pick = params.component_cells[layout, offset + bits % jnp.maximum(size - 1, 1)].astype(jnp.int32)
         last = params.component_cells[layout, offset + jnp.maximum(size - 1, 0)].astype(jnp.int32)
         pick = jnp.where(pick == cell, last, pick)
         pick = jnp.where(size > 1, pick, cell)
-        return jnp.stack([pick // self.width, pick % self.width], axis=-1).astype(jnp.int32)
+        return dynamics.cell_to_pos(pick, self.width)
 
     # ------------------------------------------------------------------------------------------
     # Step
@@ -182,10 +177,8 @@ class MazeEnv(Environment):
         to their goal (POGEMA's A* agents ignore other agents), or, for an agent that did not move on
         the last step, one of POGEMA's five actions at random (its A* agent's stuck rule)."""
         pos, goal = state.background_pos, state.background_goal
-        cell = pos[:, 0] * self.width + pos[:, 1]
-        goal_cell = goal[:, 0] * self.width + goal[:, 1]
-        nxt = params.next_hop[state.layout, goal_cell, cell].astype(jnp.int32)
-        planned = jnp.stack([nxt // self.width, nxt % self.width], axis=-1)
+        cell, goal_cell = dynamics.pos_to_cell(pos, self.width), dynamics.pos_to_cell(goal, self.width)
+        planned = dynamics.cell_to_pos(params.next_hop[state.layout, goal_cell, cell], self.width)
         random_move = dynamics.POGEMA_MOVES[jax.random.randint(key, (pos.shape[0],), 0, 5)]
         return jnp.where(state.background_moved[:, None], planned, pos + random_move)
 
@@ -280,10 +273,9 @@ class MazeEnv(Environment):
     def _nearest_free_cell(self, pos, background, layout, params) -> jax.Array:
         """The free cell nearest to pos that no background agent holds (Manhattan steps, ties to the
         lowest row, then column: `tables.relocation_table`; `dynamics.nearest_free_cell` is the rule)."""
-        cells = params.relocation_cells[layout, pos[0] * self.width + pos[1]].astype(jnp.int32)
-        held = jnp.any(cells[:, None] == background[None, :, 0] * self.width + background[None, :, 1], axis=1)
-        cell = cells[jnp.argmin(held)]
-        return jnp.stack([cell // self.width, cell % self.width]).astype(jnp.int32)
+        cells = params.relocation_cells[layout, dynamics.pos_to_cell(pos, self.width)].astype(jnp.int32)
+        held = jnp.any(cells[:, None] == dynamics.pos_to_cell(background, self.width)[None, :], axis=1)
+        return dynamics.cell_to_pos(cells[jnp.argmin(held)], self.width)
 
     def episode_metrics(self, state: EnvState, terminated: jax.Array, params: EnvParams) -> dict[str, jax.Array]:
         """Per-episode metrics, valid on the step where the episode ends (terminated | truncated)."""

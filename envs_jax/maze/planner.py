@@ -26,14 +26,10 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from envs_jax.maze.dynamics import DIRECTIONS
+from envs_jax.maze.dynamics import DIRECTIONS, cell_to_pos, pos_to_cell
 from envs_jax.maze.layouts import UNREACHABLE
 
 INFINITE_COST = 1.0e6
-
-
-def _cells_to_pos(cells: jax.Array, width: int) -> jax.Array:
-    return jnp.stack([cells // width, cells % width], axis=-1).astype(jnp.int32)
 
 
 def _bits_to_mask(words: jax.Array, size: int) -> jax.Array:
@@ -50,12 +46,11 @@ def static_plan(params, layout, pos, goal, radius: int) -> tuple[jax.Array, jax.
     read from the precomputed bits (`tables.path_window_bits`).
     """
     width = params.walls.shape[2]
-    goal_cell = goal[0] * width + goal[1]
-    cell = pos[0] * width + pos[1]
+    goal_cell, cell = pos_to_cell(goal, width), pos_to_cell(pos, width)
     first = params.next_hop[layout, goal_cell, cell].astype(jnp.int32)
     second = params.next_hop[layout, goal_cell, first].astype(jnp.int32)
     drawing = _bits_to_mask(params.path_bits[layout, goal_cell, cell], 2 * radius + 3)[1:-1, 1:-1]
-    return _cells_to_pos(jnp.stack([first, second]), width), drawing
+    return cell_to_pos(jnp.stack([first, second]), width), drawing
 
 
 def deviation_plan(params, layout, pos, goal, background_pos, radius: int) -> tuple[jax.Array, jax.Array]:
@@ -68,11 +63,11 @@ def deviation_plan(params, layout, pos, goal, background_pos, radius: int) -> tu
     """
     height, width = params.walls.shape[1:]
     m = 2 * radius + 1
-    goal_cell = goal[0] * width + goal[1]
+    goal_cell = pos_to_cell(goal, width)
     first = pos[None, :] + DIRECTIONS  # (4, 2), one candidate per first move
     inside = (first[:, 0] >= 0) & (first[:, 0] < height) & (first[:, 1] >= 0) & (first[:, 1] < width)
     first = jnp.clip(first, 0, jnp.array([height - 1, width - 1]))
-    cells = first[:, 0] * width + first[:, 1]
+    cells = pos_to_cell(first, width)
     drawings = _bits_to_mask(params.path_bits[layout, goal_cell, cells], m + 2)  # (4, m + 2, m + 2) around n
     visible = jnp.all(jnp.abs(background_pos - pos) <= radius, axis=-1)
     rel = background_pos[None, :, :] - first[:, None, :] + radius + 1  # (4, N, 2) in each candidate's window
@@ -88,7 +83,7 @@ def deviation_plan(params, layout, pos, goal, background_pos, radius: int) -> tu
     centre = jnp.zeros((m, m), bool).at[radius, radius].set(True)
     drawing = jnp.where(stay, centre, shifted[best] | centre)
     second = params.next_hop[layout, goal_cell, cells[best]].astype(jnp.int32)
-    waypoints = jnp.stack([first[best], _cells_to_pos(second, width)])
+    waypoints = jnp.stack([first[best], cell_to_pos(second, width)])
     return jnp.where(stay, pos[None, :], waypoints), drawing
 
 
@@ -99,7 +94,7 @@ def window_field(params, layout, pos, goal, background_pos, radius: int, sweeps:
     cannot be entered), S = 2r + 3, window cell (i, j) = map cell pos + (i, j) - (r + 1).
     """
     size = 2 * radius + 3
-    goal_cell = goal[0] * params.walls.shape[2] + goal[1]
+    goal_cell = pos_to_cell(goal, params.walls.shape[2])
     # padded tables (by r + 1): the window of map cell pos starts at padded index pos
     static = jax.lax.dynamic_slice(params.distance_padded, (layout, goal_cell, pos[0], pos[1]), (1, 1, size, size))[
         0, 0
