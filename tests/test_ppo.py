@@ -1,0 +1,75 @@
+"""Hybrid PPO (H-PPO): config checks, learning thresholds at fixed seeds, determinism, vmap over seeds."""
+
+from __future__ import annotations
+
+import chex
+import jax
+import numpy as np
+import pytest
+
+import envs_jax.maze as maze
+from envs_jax import probes
+from tart_jax import ppo
+
+pytestmark = pytest.mark.timeout(300)
+
+
+def train(env, env_params, config, seed=0, chunks=1):
+    init, update_chunk = ppo.make_train(config, env, env_params)
+    init, update_chunk = jax.jit(init), jax.jit(update_chunk)
+    state = init(jax.random.PRNGKey(seed))
+    history = []
+    for _ in range(chunks):
+        state, metrics = update_chunk(state)
+        history.append(jax.tree.map(np.asarray, metrics))
+    return state, {k: np.concatenate([h[k] for h in history]) for k in history[0]}
+
+
+@pytest.mark.parametrize(
+    "field, value, message",
+    [
+        ("num_minibatches", 3, "not divisible by num_minibatches = 3"),
+        ("num_envs", 0, "num_envs must be >= 1"),
+        ("learning_rate", -1e-3, "learning_rate must be > 0"),
+        ("gamma", 1.5, "0 < gamma <= 1"),
+    ],
+)
+def test_bad_config_fails_before_compiling_naming_the_field(field, value, message):
+    env, params = probes.make_hybrid_bandit()
+    config = ppo.PPOConfig(**{"num_envs": 8, "rollout_steps": 4, field: value})
+    with pytest.raises(ValueError, match=message):
+        ppo.make_train(config, env, params)
+
+
+def test_hppo_solves_the_hybrid_bandit():
+    # random play returns 0.043 (probes.py); the optimum is 1.0
+    env, params = probes.make_hybrid_bandit()
+    config = ppo.PPOConfig(num_envs=64, rollout_steps=16, updates_per_chunk=10, learning_rate=1e-3)
+    _, metrics = train(env, params, config, chunks=2)
+    assert metrics["episode_return"][-5:].mean() >= 0.8, metrics["episode_return"]
+
+
+def test_hppo_learns_the_easy_maze():
+    # a uniformly random hybrid policy succeeds in about 20 % of Easy episodes (experiments.maze_demo)
+    env, params = maze.make("easy")
+    config = ppo.PPOConfig(num_envs=64, rollout_steps=32, updates_per_chunk=10)
+    _, metrics = train(env, params, config, chunks=3)
+    assert metrics["success_rate"][-5:].mean() >= 0.9, metrics["success_rate"]
+    # a shortest-path follower returns about 0.9 on Easy; random play about -1.5
+    assert metrics["episode_return"][-5:].mean() > 0.7, metrics["episode_return"]
+
+
+def test_same_seed_same_metrics_and_seeds_vmap():
+    env, params = maze.make("easy")
+    config = ppo.PPOConfig(num_envs=16, rollout_steps=8, updates_per_chunk=2, num_epochs=2, num_minibatches=2)
+    state_a, metrics_a = train(env, params, config, seed=3)
+    state_b, metrics_b = train(env, params, config, seed=3)
+    chex.assert_trees_all_equal(metrics_a, metrics_b)
+    chex.assert_trees_all_equal(state_a.params, state_b.params)
+    init, update_chunk = ppo.make_train(config, env, params)
+    states = jax.jit(jax.vmap(init))(jax.random.split(jax.random.PRNGKey(3), 2))
+    states, metrics = jax.jit(jax.vmap(update_chunk))(states)
+    assert metrics["loss_value"].shape == (2, 2)
+    assert np.isfinite(np.asarray(metrics["loss_value"])).all()
+    leaves = jax.tree.leaves(states.params)
+    assert any(not np.array_equal(np.asarray(leaf[0]), np.asarray(leaf[1])) for leaf in leaves)
