@@ -108,15 +108,22 @@ def test_history_windows_hand_case():
 
 
 @pytest.mark.parametrize("k", [1, 2, 3, 6, 7])
-def test_history_windows_match_reference_random(k):
-    rng = np.random.default_rng(k)
+@pytest.mark.parametrize("kind", ["history", "future"])
+def test_windows_match_reference_random(kind, k):
+    window_fn, reference_fn, seed = {
+        "history": (segments.history_windows, history_reference, k),
+        "future": (segments.future_windows, future_reference, 10 + k),
+    }[kind]
+    rng = np.random.default_rng(seed)
     done = rng.random((9, 3)) < 0.3
     x = make_items(9, 3)
-    windows, valid = segments.history_windows(jnp.asarray(x), jnp.asarray(done), k)
-    reference_windows, reference_valid = history_reference(x, done, k)
+    windows, valid = window_fn(jnp.asarray(x), jnp.asarray(done), k)
+    reference_windows, reference_valid = reference_fn(x, done, k)
     np.testing.assert_array_equal(windows, reference_windows)
     np.testing.assert_array_equal(valid, reference_valid)
     assert np.all(np.isfinite(windows))
+    if kind == "future":
+        assert not np.any(valid[9 - k + 1 :])  # the last K - 1 steps never have a full future
 
 
 def test_initial_history_makes_first_windows_valid():
@@ -180,18 +187,6 @@ def test_future_windows_hand_case():
     reference_windows, reference_valid = future_reference(x, DONE, HORIZON)
     np.testing.assert_array_equal(windows, reference_windows)
     np.testing.assert_array_equal(valid, reference_valid)
-
-
-@pytest.mark.parametrize("k", [1, 2, 3, 6, 7])
-def test_future_windows_match_reference_random(k):
-    rng = np.random.default_rng(10 + k)
-    done = rng.random((9, 3)) < 0.3
-    x = make_items(9, 3)
-    windows, valid = segments.future_windows(jnp.asarray(x), jnp.asarray(done), k)
-    reference_windows, reference_valid = future_reference(x, done, k)
-    np.testing.assert_array_equal(windows, reference_windows)
-    np.testing.assert_array_equal(valid, reference_valid)
-    assert not np.any(valid[9 - k + 1 :])  # the last K - 1 steps never have a full future
 
 
 # ----------------------------------------------------------------------------------------------- episodes and positives
