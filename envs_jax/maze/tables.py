@@ -180,22 +180,27 @@ def build_params(
     base = np.where(walls, WALL_VALUE, FREE_VALUE).astype(np.float32)
     r = obs_radius
     local_base = np.pad(base, [(0, 0), (r, r), (r, r)], constant_values=OUTSIDE_VALUE)
-    free_distance = np.where(
-        walls.reshape(num_layouts, 1, height, width),
-        layouts.UNREACHABLE,
-        distance.reshape(num_layouts, cells, height, width),
-    )
-    distance_padded = np.pad(
-        free_distance, [(0, 0), (0, 0), (r + 1, r + 1), (r + 1, r + 1)], constant_values=layouts.UNREACHABLE
-    ).astype(np.int16)
+    # the padded field is read by the Bellman-Ford planner only (Hard with planner_sweeps > 0)
+    uses_window_field = num_background_agents > 0 and planner_sweeps > 0
+    if uses_window_field:
+        free_distance = np.where(
+            walls.reshape(num_layouts, 1, height, width),
+            layouts.UNREACHABLE,
+            distance.reshape(num_layouts, cells, height, width),
+        )
+        distance_padded = np.pad(
+            free_distance, [(0, 0), (0, 0), (r + 1, r + 1), (r + 1, r + 1)], constant_values=layouts.UNREACHABLE
+        ).astype(np.int16)
+    else:
+        distance_padded = np.zeros((num_layouts, 1, 1, 1), np.int16)
     relocation = np.stack([relocation_table(w, num_background_agents + 1) for w in walls])
     # Hard's planner reads the drawing from the cell after the agent's, so one step fewer keeps the
     # drawn length at path_length; with the Bellman-Ford planner the table is not read at all
     drawn_steps = path_length - (1 if num_background_agents else 0)
     path_bits = np.stack(
-        [path_window_bits(h, width, r, drawn_steps) for h in next_hop]
-        if num_background_agents == 0 or planner_sweeps == 0
-        else [np.zeros((1, 1, 1), np.uint32)] * num_layouts
+        [np.zeros((1, 1, 1), np.uint32)] * num_layouts
+        if uses_window_field
+        else [path_window_bits(h, width, r, drawn_steps) for h in next_hop]
     )
     bg_starts = np.full((num_background_agents, 2), -1, dtype=np.int32)
     for i, cell in enumerate(background_starts):

@@ -23,7 +23,7 @@ class EnvParams:
     local_base: jax.Array  # float32[L, H + 2r, W + 2r]: channel-0 values (free / wall / outside), padded by r
     distance: jax.Array  # int16[L, C (goal), C (cell)]: BFS steps from cell to goal (walls: 1 + best neighbour)
     next_hop: jax.Array  # int16[L, C (goal), C (cell)]: next cell of the planner's static path
-    distance_padded: jax.Array  # int16[L, C, H + 2r + 2, W + 2r + 2]: distance on free cells only, padded
+    distance_padded: jax.Array  # int16[L, C, H + 2r + 2, W + 2r + 2]: free-cell distances, padded (Bellman-Ford only)
     relocation_cells: jax.Array  # int16[L, C, N + 1]: nearest free cells of each cell, nearest first
     path_bits: jax.Array  # uint32[L, C (goal), C (cell), ceil((m + 2)^2 / 32)]: static path drawings
     start_cells: jax.Array  # int16[L, C]: cells with a goal at >= min distance, padded with the first one
