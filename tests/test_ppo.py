@@ -1,4 +1,4 @@
-"""Hybrid PPO (H-PPO): config checks, learning thresholds at fixed seeds, determinism, vmap over seeds."""
+"""The shared trainer as H-PPO (and its config checks): learning thresholds at fixed seeds, determinism, vmap."""
 
 from __future__ import annotations
 
@@ -10,6 +10,7 @@ import pytest
 import envs_jax.maze as maze
 from envs_jax import probes
 from tart_jax import ppo
+from tart_jax.config import TrainConfig, config_for
 
 pytestmark = pytest.mark.timeout(300)
 
@@ -28,7 +29,7 @@ def train(env, env_params, config, seed=0, chunks=1):
 @pytest.mark.parametrize(
     "field, value, message",
     [
-        ("num_minibatches", 3, "not divisible by num_minibatches = 3"),
+        ("num_minibatches", 3, "num_envs = 8 is not divisible by num_minibatches = 3"),
         ("num_envs", 0, "num_envs must be >= 1"),
         ("learning_rate", -1e-3, "learning_rate must be > 0"),
         ("gamma", 1.5, "0 < gamma <= 1"),
@@ -36,15 +37,24 @@ def train(env, env_params, config, seed=0, chunks=1):
 )
 def test_bad_config_fails_before_compiling_naming_the_field(field, value, message):
     env, params = probes.make_hybrid_bandit()
-    config = ppo.PPOConfig(**{"num_envs": 8, "rollout_steps": 4, field: value})
+    config = TrainConfig(**{"num_envs": 8, "rollout_steps": 4, field: value})
     with pytest.raises(ValueError, match=message):
         ppo.make_train(config, env, params)
+
+
+def test_unknown_algo_and_field_are_named():
+    with pytest.raises(ValueError, match="unknown algo 'ppo2'"):
+        config_for("ppo2")
+    with pytest.raises(ValueError, match="num_env"):
+        config_for("tart", num_env=3)
+    with pytest.raises(ValueError, match="use_nce and use_vq need use_representation"):
+        TrainConfig(use_representation=False).validate()
 
 
 def test_hppo_solves_the_hybrid_bandit():
     # random play returns 0.043 (probes.py); the optimum is 1.0
     env, params = probes.make_hybrid_bandit()
-    config = ppo.PPOConfig(num_envs=64, rollout_steps=16, updates_per_chunk=10, learning_rate=1e-3)
+    config = config_for("hppo", num_envs=64, rollout_steps=16, updates_per_chunk=10, learning_rate=1e-3)
     _, metrics = train(env, params, config, chunks=2)
     assert metrics["episode_return"][-5:].mean() >= 0.8, metrics["episode_return"]
 
@@ -52,7 +62,7 @@ def test_hppo_solves_the_hybrid_bandit():
 def test_hppo_learns_the_easy_maze():
     # a uniformly random hybrid policy succeeds in about 20 % of Easy episodes (experiments.maze_demo)
     env, params = maze.make("easy")
-    config = ppo.PPOConfig(num_envs=64, rollout_steps=32, updates_per_chunk=10)
+    config = config_for("hppo", num_envs=64, rollout_steps=32, updates_per_chunk=10)
     _, metrics = train(env, params, config, chunks=3)
     assert metrics["success_rate"][-5:].mean() >= 0.9, metrics["success_rate"]
     # a shortest-path follower returns about 0.9 on Easy; random play about -1.5
@@ -61,7 +71,7 @@ def test_hppo_learns_the_easy_maze():
 
 def test_same_seed_same_metrics_and_seeds_vmap():
     env, params = maze.make("easy")
-    config = ppo.PPOConfig(num_envs=16, rollout_steps=8, updates_per_chunk=2, num_epochs=2, num_minibatches=2)
+    config = config_for("hppo", num_envs=16, rollout_steps=8, updates_per_chunk=2, num_epochs=2, num_minibatches=2)
     state_a, metrics_a = train(env, params, config, seed=3)
     state_b, metrics_b = train(env, params, config, seed=3)
     chex.assert_trees_all_equal(metrics_a, metrics_b)

@@ -1,0 +1,134 @@
+"""The one frozen config of the on-policy trainer (TART and H-PPO), and the algorithms it names.
+
+The paper (Sec. III, Algorithm 1) leaves most hyperparameters out; the values chosen here are marked
+"(our choice)" with the reason. `config_for(algo, **overrides)` gives the config of one algorithm of
+Table I that shares this trainer:
+
+| algo          | representation (phi -> H, P, W, codebook) | L_NCE | L_VQ | pi_c, V_c conditioned on   |
+|---------------|--------------------------------------------|-------|------|-----------------------------|
+| `tart`        | yes                                        | yes   | yes  | a_d, q = sg[c_i] (Eq. 8)    |
+| `tart-no-nce` | yes                                        | no    | yes  | a_d, q = sg[c_i]            |
+| `tart-no-vq`  | yes (no codebook)                          | yes   | no   | a_d, sg[h_t] (unquantized)  |
+| `hppo`        | no (Fan et al. 2019)                       | no    | no   | nothing: pi_c(a_c \\| s)    |
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+ALGORITHMS = ("tart", "tart-no-nce", "tart-no-vq", "hppo")
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """Hyperparameters of one training run (one field, one comment)."""
+
+    # --- rollout and PPO
+    num_envs: int = 64  # parallel envs per seed
+    rollout_steps: int = 32  # T: env steps per env between updates
+    updates_per_chunk: int = 10  # updates per update_chunk call (one lax.scan)
+    num_epochs: int = 4  # passes over each rollout
+    num_minibatches: int = 4  # minibatches per pass; a minibatch is num_envs / num_minibatches whole env columns
+    learning_rate: float = 3e-4  # Adam step size
+    max_grad_norm: float = 0.5  # global gradient-norm clip
+    gamma: float = 0.99  # discount
+    gae_lambda: float = 0.95  # GAE lambda
+    clip_eps: float = 0.2  # PPO ratio clip, also used for the value clip
+    value_coef: float = 0.5  # weight of the two value losses
+    entropy_coef_discrete: float = 0.01  # entropy bonus of pi_d
+    entropy_coef_continuous: float = 0.001  # entropy bonus of pi_c (its Gaussian's closed form)
+    # --- networks
+    channels: int = 8  # conv channels of phi (the paper preset uses Learn-to-Follow's 64)
+    num_blocks: int = 0  # residual blocks of phi (XLA:CPU runs 16-channel block gradients ~10x slower in scans)
+    state_dim: int = 128  # z = phi(s)
+    hidden: int = 128  # width of actor, critic and projector MLPs
+    # --- TART's representation (Sec. III-A..C)
+    use_representation: bool = True  # False: H-PPO, no encoders psi/H/P/codebook and no conditioning of pi_c, V_c
+    use_nce: bool = True  # L_NCE of Eq. (6) in the loss (False: TART w/o L_NCE)
+    use_vq: bool = True  # quantize h_t with the codebook and add L_VQ of Eq. (9) (False: TART w/o L_VQ)
+    history_len: int = 4  # K: states in the context and continuous actions in the future segment (our choice)
+    action_embed_dim: int = 16  # width of u_d = psi_d(a_d) and u_c = psi_c(a_c) (our choice)
+    code_dim: int = 32  # d: width of h_t, p_t and the codebook entries (our choice)
+    num_codes: int = 16  # M: codebook entries, tactical modes (our choice; perplexity and dead codes are logged)
+    codebook_init_std: float = 0.1  # sigma of c_i ~ N(0, sigma^2 I) (Algorithm 1); near h's initial scale
+    codebook_restart: bool = True  # move codes no context chose in an epoch onto batch contexts (our remedy
+    # against codebook collapse; False = the paper's plain VQ, which collapses to 1 code on the Easy maze)
+    temperature: float = 0.1  # tau of sim(x, y) = x^T W y / tau (our choice, the usual InfoNCE value)
+    positive_window: int = 1  # segments up to this many steps apart in one episode are positives (TACO-style)
+    vq_beta: float = 0.25  # beta, the commitment weight of Eq. (9) (van den Oord et al. 2017's value)
+    lambda_nce: float = 0.1  # lambda_NCE of Eq. (10) (our choice: NCE's gradient stays below the PPO terms)
+    lambda_vq: float = 0.5  # lambda_VQ of Eq. (10) (our choice)
+    warmup_updates: int = 5  # stage 1: updates that fit only the representation on exploratory rollouts
+    # (Algorithm 1; the initial near-uniform policy explores, its env steps count toward the budget)
+
+    @property
+    def batch_size(self) -> int:
+        return self.num_envs * self.rollout_steps
+
+    @property
+    def envs_per_minibatch(self) -> int:
+        if self.num_envs % self.num_minibatches:
+            raise ValueError(
+                f"num_envs = {self.num_envs} is not divisible by num_minibatches = {self.num_minibatches} "
+                "(a minibatch holds whole env columns, so InfoNCE sees contiguous segments)"
+            )
+        return self.num_envs // self.num_minibatches
+
+    @property
+    def conditions_on_code(self) -> bool:
+        """pi_c and V_c see (a_d, q): TART and its ablations."""
+        return self.use_representation
+
+    def validate(self) -> TrainConfig:
+        """Raise ValueError naming the field of a bad value; returns self."""
+        positive = (
+            "num_envs", "rollout_steps", "updates_per_chunk", "num_epochs", "num_minibatches", "channels",
+            "state_dim", "hidden", "history_len", "action_embed_dim", "code_dim", "num_codes",
+        )  # fmt: skip
+        for name in positive:
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("num_blocks", "positive_window", "warmup_updates"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        for name in ("learning_rate", "max_grad_norm", "clip_eps", "temperature", "codebook_init_std", "vq_beta"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        for name in ("value_coef", "entropy_coef_discrete", "entropy_coef_continuous", "lambda_nce", "lambda_vq"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if not (0 < self.gamma <= 1):
+            raise ValueError(f"gamma must satisfy 0 < gamma <= 1, got {self.gamma}")
+        if not (0 <= self.gae_lambda <= 1):
+            raise ValueError(f"gae_lambda must satisfy 0 <= gae_lambda <= 1, got {self.gae_lambda}")
+        if not self.use_representation and (self.use_nce or self.use_vq):
+            raise ValueError("use_nce and use_vq need use_representation=True (H-PPO has no representation)")
+        if self.history_len > self.rollout_steps:
+            raise ValueError(f"history_len = {self.history_len} must be <= rollout_steps = {self.rollout_steps}")
+        _ = self.envs_per_minibatch
+        return self
+
+
+_ALGORITHM_SWITCHES = {
+    "tart": {},
+    "tart-no-nce": {"use_nce": False},
+    "tart-no-vq": {"use_vq": False},
+    "hppo": {"use_representation": False, "use_nce": False, "use_vq": False, "warmup_updates": 0},
+}
+
+
+def config_for(algo: str, **overrides) -> TrainConfig:
+    """The validated TrainConfig of `algo` (one of ALGORITHMS), with field overrides on top."""
+    if algo not in _ALGORITHM_SWITCHES:
+        raise ValueError(f"unknown algo {algo!r}; choose one of {list(ALGORITHMS)}")
+    unknown = set(overrides) - {field.name for field in dataclasses.fields(TrainConfig)}
+    if unknown:
+        raise ValueError(f"unknown TrainConfig fields {sorted(unknown)}")
+    return TrainConfig(**{**_ALGORITHM_SWITCHES[algo], **overrides}).validate()
+
+
+def algo_of(config: TrainConfig) -> str:
+    """The ALGORITHMS name whose switches `config` has (for labels and file names)."""
+    switches = (config.use_representation, config.use_nce, config.use_vq)
+    names = {(True, True, True): "tart", (True, False, True): "tart-no-nce", (True, True, False): "tart-no-vq"}
+    return names.get(switches, "hppo" if not config.use_representation else "tart-custom")

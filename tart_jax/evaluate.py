@@ -1,0 +1,100 @@
+"""Policy evaluation on held-out layouts: one episode per env, every env in parallel, inside one `lax.scan`.
+
+`make_evaluate(config, env, env_params, num_envs)` returns a pure `evaluate(params, key) -> dict` (jit it,
+vmap it over seeds). Each env plays exactly its first episode (the scan runs the env's horizon, after which
+every episode has terminated or been truncated); the metrics the env reports at that episode's end are kept.
+
+Choice (the paper is silent): evaluation is greedy by default (argmax a_d, tanh(mean) a_c); codes are
+chosen as at training time. Besides the env's per-episode metrics (success, time_to_goal, coverage,
+option use ...) it returns how often each code and option were chosen, and, for envs whose state has
+`agent_pos` and `layout` (the maze), a visitation count per layout cell for heatmaps.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from tart_jax import ppo, tart
+from tart_jax.config import TrainConfig
+
+
+def make_evaluate(config: TrainConfig, env, env_params, num_envs: int, deterministic: bool = True):
+    """evaluate(params, key) -> {"episode": {metric: (num_envs,)}, "code_counts": (M,), "option_counts": (A,),
+    "visits": (L, H, W) int32 (maze only)}; see the module docstring."""
+    if num_envs < 1:
+        raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+    agent = ppo.make_agent(config, env)
+    horizon = int(env_params.horizon)
+    reset = jax.vmap(env.reset, (0, None))
+    step = jax.vmap(env.step, (0, 0, 0, None))
+    k = config.history_len
+
+    def evaluate(params, key: jax.Array) -> dict:
+        reset_key, key = jax.random.split(key)
+        obs, env_state = reset(jax.random.split(reset_key, num_envs), env_params)
+        _, _, _, _, _, info_shape = jax.eval_shape(
+            step, jax.random.split(key, num_envs), env_state, (jnp.zeros(num_envs, jnp.int32),
+                                                               jnp.zeros((num_envs, ppo.CONTINUOUS_DIM))), env_params
+        )  # fmt: skip
+        metric_names = [name for name, leaf in info_shape.items() if name != "final_obs" and leaf.shape == (num_envs,)]
+        has_cells = hasattr(env_state, "agent_pos") and hasattr(env_state, "layout")
+
+        def body(carry, step_key):
+            obs, env_state, z_past, episode_start, finished, recorded, counts = carry
+            act_key, env_key = jax.random.split(step_key)
+            decision = tart.act(agent, params, obs, z_past, episode_start, act_key, deterministic)
+            active = ~finished
+            counts = dict(counts)
+            counts["option_counts"] = counts["option_counts"] + jnp.sum(
+                jax.nn.one_hot(decision["option"], env.num_actions) * active[:, None], axis=0
+            )
+            if config.use_vq:
+                counts["code_counts"] = counts["code_counts"] + jnp.sum(
+                    jax.nn.one_hot(decision["code_index"], config.num_codes) * active[:, None], axis=0
+                )
+            if has_cells:
+                pos, seen = env_state.agent_pos, active.astype(jnp.int32)
+                counts["visits"] = counts["visits"].at[env_state.layout, pos[:, 0], pos[:, 1]].add(seen)
+            action = (decision["option"], jnp.tanh(decision["pre_tanh"]))
+            obs, env_state, _, terminated, truncated, info = step(
+                jax.random.split(env_key, num_envs), env_state, action, env_params
+            )
+            done = terminated | truncated
+            first_end = done & active
+            recorded = {name: jnp.where(first_end, info[name], recorded[name]) for name in metric_names}
+            carry = (obs, env_state, decision["z_window"][:, 1:], done, finished | done, recorded, counts)
+            return carry, None
+
+        recorded = {name: jnp.zeros(num_envs, info_shape[name].dtype) for name in metric_names}
+        counts = {"option_counts": jnp.zeros(env.num_actions)}
+        if config.use_vq:
+            counts["code_counts"] = jnp.zeros(config.num_codes)
+        if has_cells:
+            counts["visits"] = jnp.zeros(env_params.walls.shape, jnp.int32)
+        carry = (
+            obs, env_state, jnp.zeros((num_envs, k - 1, config.state_dim)), jnp.ones(num_envs, bool),
+            jnp.zeros(num_envs, bool), recorded, counts,
+        )  # fmt: skip
+        carry, _ = jax.lax.scan(body, carry, jax.random.split(key, horizon))
+        _, _, _, _, finished, recorded, counts = carry
+        return {"episode": recorded, "finished": finished, **counts}
+
+    return evaluate
+
+
+def summarize(result: dict) -> dict:
+    """Scalar means of an `evaluate` result (host side): each episode metric's mean, the share of decisions
+    per option, and the code perplexity / dead codes of the chosen codes."""
+    summary = {name: float(np.mean(values)) for name, values in result["episode"].items()}
+    options = np.asarray(result["option_counts"], np.float64)
+    for index, share in enumerate(options / max(options.sum(), 1.0)):
+        summary[f"option_share_{index}"] = float(share)
+    if "code_counts" in result:
+        codes = np.asarray(result["code_counts"], np.float64)
+        probs = codes / max(codes.sum(), 1.0)
+        entropy = -np.sum(probs[probs > 0] * np.log(probs[probs > 0]))
+        summary["code_perplexity"] = float(np.exp(entropy))
+        summary["dead_codes"] = float(np.sum(codes == 0))
+    return summary

@@ -1,0 +1,257 @@
+"""TART's agent: encoders, projectors, codebook, factorized actor and two-head critic (Sec. III, Eqs. (5)-(10)).
+
+`Agent` is one Linen module whose named methods are the pieces the rollout and the losses compose; with
+`config.use_representation=False` it is H-PPO's network (phi, pi_d, pi_c(a_c | s), V_d(s), V_c(s)).
+
+Conditioning choices (the paper is silent):
+- pi_c and V_c see a_d as a one-hot and the tactical code q (Eq. 8), both as data: q = sg[c_{i_t}] is stored
+  at rollout time (Algorithm 1 stores q_t), so L_RL sends no gradient into the codebook or the projectors,
+  and the PPO ratio of pi_c is computed against exactly the code the action was sampled with.
+- Without VQ (TART w/o L_VQ) the condition is the unquantized sg[h_t].
+- phi is shared: L_RL and L_NCE (through H's state history) both shape it.
+- The context at an episode's first K - 1 steps repeats the episode's first state (segments.history_windows'
+  padding), at inference and in the loss alike.
+"""
+
+from __future__ import annotations
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from tart_jax import distributions, losses, networks, segments
+from tart_jax.config import TrainConfig
+
+
+class Agent(nn.Module):
+    """All trainable modules of TART (or of H-PPO when `config.use_representation` is False)."""
+
+    num_actions: int
+    continuous_dim: int
+    config: TrainConfig
+
+    def setup(self):
+        c = self.config
+        self.phi = networks.StateEncoder(c.channels, c.num_blocks, state_dim=c.state_dim)
+        self.actor = networks.HybridActor(self.num_actions, self.continuous_dim, c.hidden, c.conditions_on_code)
+        self.critic = networks.Critic(c.hidden, c.conditions_on_code)
+        if c.use_representation:
+            self.psi_d = networks.DiscreteActionEncoder(self.num_actions, c.action_embed_dim)
+            self.psi_c = networks.ContinuousActionEncoder(c.action_embed_dim, c.hidden)
+            self.context_projector = networks.ContextProjector(c.code_dim, c.hidden)
+            self.future_projector = networks.FutureProjector(c.code_dim, c.hidden)
+            self.similarity = networks.BilinearSimilarity(c.code_dim)
+        if c.use_vq:
+            self.codebook = networks.Codebook(c.num_codes, c.code_dim, c.codebook_init_std)
+            # h_hat of Eq. (9): the embedding reconstructed from the (straight-through) code
+            self.decoder = nn.Dense(c.code_dim)
+
+    def encode(self, obs: dict) -> jax.Array:
+        """z = phi(s): obs with leading axes (...) -> (..., state_dim)."""
+        return self.phi(obs["local"], obs["vector"])
+
+    def discrete_logits(self, z: jax.Array) -> jax.Array:
+        """pi_d's logits (..., num_actions) (mask them with the env's action mask)."""
+        return self.actor.discrete_logits(z)
+
+    def condition(self, option: jax.Array, code: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """(one-hot a_d, q) fed to pi_c and V_c; empty (..., 0) arrays for H-PPO."""
+        if not self.config.conditions_on_code:
+            empty = jnp.zeros((*option.shape, 0), jnp.float32)
+            return empty, empty
+        return jax.nn.one_hot(option, self.num_actions), code
+
+    def continuous_params(self, z, option, code) -> tuple[jax.Array, jax.Array]:
+        """pi_c(a_c | s, a_d, q) pre-tanh mean and log_std (..., continuous_dim)."""
+        return self.actor.continuous_params(z, *self.condition(option, code))
+
+    def values(self, z, option, code) -> tuple[jax.Array, jax.Array]:
+        """(V_d(s), V_c(s, a_d, q)), each (...)."""
+        return self.critic(z, *self.condition(option, code))
+
+    def context(self, z_history: jax.Array, option: jax.Array) -> jax.Array:
+        """h_t = H([z_{t-K+1:t}, psi_d(a_{t,d})]) (Eq. 5): z_history (..., K, Z), option (...) -> (..., code_dim)."""
+        return self.context_projector(z_history, self.psi_d(option))
+
+    def future(self, continuous_window: jax.Array) -> jax.Array:
+        """p_t = P(psi_c(a_{t:t+K-1,c})) (Eq. 5): (..., K, continuous_dim) -> (..., code_dim)."""
+        return self.future_projector(self.psi_c(continuous_window))
+
+    def codes(self) -> jax.Array:
+        """The codebook (M, code_dim)."""
+        return self.codebook()
+
+    def reconstruct(self, q_straight_through: jax.Array) -> jax.Array:
+        """h_hat of Eq. (9) from the straight-through code (..., code_dim)."""
+        return self.decoder(q_straight_through)
+
+    def bilinear_w(self) -> jax.Array:
+        """W of sim(x, y) = x^T W y / tau (Eq. 6), (code_dim, code_dim)."""
+        return self.similarity()
+
+    def __call__(self, obs: dict) -> jax.Array:
+        """Touches every parameter once (for `init`); obs with leading axis (B,)."""
+        z = self.encode(obs)
+        option = jnp.zeros(z.shape[:-1], jnp.int32)
+        code = jnp.zeros((*z.shape[:-1], self.config.code_dim), z.dtype)
+        outputs = [self.discrete_logits(z), *self.continuous_params(z, option, code), *self.values(z, option, code)]
+        if self.config.use_representation:
+            k = self.config.history_len
+            outputs += [self.context(jnp.repeat(z[..., None, :], k, axis=-2), option)]
+            outputs += [self.future(jnp.zeros((*z.shape[:-1], k, self.continuous_dim))), self.bilinear_w()]
+        if self.config.use_vq:
+            outputs += [self.codes(), self.reconstruct(code)]
+        return jnp.concatenate([jnp.ravel(x) for x in outputs])
+
+
+def select_code(agent: Agent, params, z_window: jax.Array, option: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """The condition q_t of pi_c after a_d was chosen (Algorithm 1, lines "u_d = psi_d(a_d) ... q = sg[c_i]").
+
+    Args:
+        z_window: (..., K, Z) z_{t-K+1:t}; option: (...) int32 a_{t,d}.
+
+    Returns:
+        code: (..., code_dim) sg[c_{i_t}] (TART), sg[h_t] (no VQ) or a zero-width array (H-PPO).
+        index: (...) int32 i_t of Eq. (7); 0 when there is no codebook.
+    """
+    config = agent.config
+    if not config.use_representation:
+        return jnp.zeros((*option.shape, 0), jnp.float32), jnp.zeros(option.shape, jnp.int32)
+    h = agent.apply(params, z_window, option, method=Agent.context)
+    if not config.use_vq:
+        return jax.lax.stop_gradient(h), jnp.zeros(option.shape, jnp.int32)
+    codebook = agent.apply(params, method=Agent.codes)
+    flat_h = h.reshape((-1, h.shape[-1]))
+    index, _ = losses.vq_assign(flat_h, codebook)  # Eq. (7)
+    return jax.lax.stop_gradient(codebook[index]).reshape(h.shape), index.reshape(option.shape)
+
+
+def act(
+    agent: Agent, params, obs: dict, z_past: jax.Array, episode_start: jax.Array, key: jax.Array,
+    deterministic: bool = False,
+) -> dict:  # fmt: skip
+    """One decision of every env, in the paper's inference order: a_d ~ pi_d(s), then q from h_t, then a_c.
+
+    Args:
+        obs: observation dict with leading axis (B,).
+        z_past: (B, K - 1, Z) the z's of the episode's previous K - 1 steps (ignored where episode_start).
+        episode_start: (B,) bool, obs is an episode's first: the history repeats its z (as in the loss).
+        deterministic: argmax a_d and tanh(mean) a_c (evaluation) instead of sampling.
+
+    Returns:
+        dict with "z" (B, Z), "z_window" (B, K, Z), "option" (B,) int32, "pre_tanh" (B, D), "code" (B, code_dim),
+        "code_index" (B,), "log_prob_d", "log_prob_c", "value_d", "value_c" (B,).
+    """
+    z = agent.apply(params, obs, method=Agent.encode)
+    z_past = jnp.where(episode_start[:, None, None], z[:, None], z_past)
+    z_window = jnp.concatenate([z_past, z[:, None]], axis=1)
+    logits = agent.apply(params, z, method=Agent.discrete_logits)
+    discrete = distributions.masked_categorical(logits, obs["action_mask"])
+    key_d, key_c = jax.random.split(key)
+    option = jnp.argmax(discrete.logits, -1) if deterministic else discrete.sample(seed=key_d)
+    option = option.astype(jnp.int32)
+    code, code_index = select_code(agent, params, z_window, option)
+    continuous = distributions.tanh_normal(*agent.apply(params, z, option, code, method=Agent.continuous_params))
+    pre_tanh = continuous.mean if deterministic else continuous.sample_pre_tanh(key_c)
+    value_d, value_c = agent.apply(params, z, option, code, method=Agent.values)
+    return {
+        "z": z, "z_window": z_window, "option": option, "pre_tanh": pre_tanh, "code": code,
+        "code_index": code_index, "log_prob_d": discrete.log_prob(option),
+        "log_prob_c": continuous.log_prob_pre_tanh(pre_tanh), "value_d": value_d, "value_c": value_c,
+    }  # fmt: skip
+
+
+def bootstrap_values(agent: Agent, params, obs: dict, z_window_past: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """V_d(s') and E_{a_d ~ pi_d(s')}[V_c(s', a_d, q(s', a_d))] at the next state s' (B,) each.
+
+    V_c depends on the next step's a_d and code; averaging over the (few) valid options with pi_d's
+    probabilities, each with its deterministic code, bootstraps with no extra sampling noise. H-PPO's
+    V_c(s') does not depend on them.
+    """
+    z = agent.apply(params, obs, method=Agent.encode)
+    num_envs = z.shape[0]
+    if not agent.config.conditions_on_code:
+        no_option, no_code = jnp.zeros((num_envs,), jnp.int32), jnp.zeros((num_envs, 0), jnp.float32)
+        return agent.apply(params, z, no_option, no_code, method=Agent.values)
+    z_window = jnp.concatenate([z_window_past, z[:, None]], axis=1)
+    logits = agent.apply(params, z, method=Agent.discrete_logits)
+    probs = jax.nn.softmax(distributions.masked_categorical(logits, obs["action_mask"]).logits, axis=-1)  # (B, A)
+    options = jnp.broadcast_to(jnp.arange(agent.num_actions)[:, None], (agent.num_actions, num_envs))  # (A, B)
+    windows = jnp.broadcast_to(z_window, (agent.num_actions, *z_window.shape))
+    codes, _ = select_code(agent, params, windows, options)  # (A, B, code_dim)
+    tiled_z = jnp.broadcast_to(z, (agent.num_actions, *z.shape))
+    value_d, value_c = agent.apply(params, tiled_z, options, codes, method=Agent.values)  # (A, B)
+    return value_d[0], jnp.sum(probs.T * value_c, axis=0)
+
+
+def representation_loss(
+    agent: Agent, params, z_ext: jax.Array, done_ext: jax.Array, option, pre_tanh, key
+) -> tuple[jax.Array, dict]:
+    """lambda_NCE * L_NCE (Eq. 6) + lambda_VQ * L_VQ (Eq. 9) on a minibatch of whole env columns.
+
+    Args:
+        z_ext: (K - 1 + T, B, Z) phi of the K - 1 observations before the rollout and of the rollout's T.
+        done_ext: (K - 1 + T, B) bool episode ends of those steps.
+        option: (T, B) stored a_d; pre_tanh: (T, B, D) stored pre-tanh a_c (u_c = psi_c(tanh(.))).
+        key: PRNG key of the negatives' shuffle and of the codebook-restart candidates.
+
+    Returns:
+        (weighted loss, (metrics, restart)) where restart = {"usage": (M,) assignments per code in this
+        minibatch, "candidates": (M, code_dim) sg[h] of random contexts} (empty without VQ).
+        Contexts are always defined (the episode-start padding is what the policy sees); a segment counts for
+        L_NCE only when its future a_{t:t+K-1,c} stays inside the episode and the rollout. L_VQ covers every
+        context.
+    """
+    config = agent.config
+    k = config.history_len
+    z, done = z_ext[k - 1 :], done_ext[k - 1 :]
+    num_steps, num_envs = done.shape
+    z_windows, _ = segments.history_windows(z, done, k, initial_history=z_ext[: k - 1], initial_done=done_ext[: k - 1])
+    h = agent.apply(params, z_windows, option, method=Agent.context)  # (T, B, code_dim)
+    flat_h = segments.flatten_time_env(h)
+    total, metrics, restart = jnp.float32(0.0), {}, {}
+    shuffle_key, restart_key = jax.random.split(key)
+    if config.use_nce:
+        future, future_valid = segments.future_windows(jnp.tanh(pre_tanh), done, k)  # (T, B, K, D), (T, B)
+        p = segments.flatten_time_env(agent.apply(params, future, method=Agent.future))
+        positives = segments.segment_positive_mask(
+            num_steps, num_envs, segments.episode_ids(done), future_valid, config.positive_window
+        )
+        shuffled = segments.shuffle_negatives(shuffle_key, p, jnp.ravel(future_valid), positives, flat_h)
+        w = agent.apply(params, method=Agent.bilinear_w)
+        nce, nce_aux = losses.info_nce(
+            shuffled.anchors, shuffled.candidates, w, config.temperature, shuffled.positive_mask, shuffled.valid
+        )
+        total = total + config.lambda_nce * nce
+        metrics |= {"loss_nce": nce, "nce_accuracy": nce_aux["nce_accuracy"]}
+    if config.use_vq:
+        codebook = agent.apply(params, method=Agent.codes)
+        q_straight_through, _, index = losses.vq_quantize(flat_h, codebook)
+        h_hat = agent.apply(params, q_straight_through, method=Agent.reconstruct)
+        vq, vq_aux = losses.vq_loss(flat_h, h_hat, codebook, index, config.vq_beta)
+        total = total + config.lambda_vq * vq
+        metrics |= {"loss_vq": vq, "vq_commitment": vq_aux["commitment"]}
+        rows = jax.random.choice(restart_key, flat_h.shape[0], (config.num_codes,), replace=False)
+        restart = {
+            "usage": losses.code_usage(index, config.num_codes)["usage"],
+            "candidates": jax.lax.stop_gradient(flat_h[rows]),
+        }
+    return total, (metrics, restart)
+
+
+def restart_dead_codes(params, usage: jax.Array, candidates: jax.Array):
+    """Codebook-collapse remedy (`TrainConfig.codebook_restart`, our addition; off = the paper's plain VQ).
+
+    Entries that no context of the last epoch chose are moved onto contexts h of the batch (the "dead code
+    restart" of Dhariwal et al. 2020, Jukebox; Zeghidour et al. 2021). A non-gradient write outside the loss.
+
+    Args:
+        params: Agent params holding a codebook; usage: (M,) assignment counts; candidates: (M, code_dim).
+
+    Returns:
+        params with codebook[m] = candidates[m] where usage[m] == 0.
+    """
+    codes = params["params"]["codebook"]["codes"]
+    new_codes = jnp.where((usage == 0)[:, None], candidates, codes)
+    inner = {**params["params"], "codebook": {**params["params"]["codebook"], "codes": new_codes}}
+    return {**params, "params": inner}
