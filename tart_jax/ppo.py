@@ -18,6 +18,9 @@ observations of the previous rollout, so contexts at the rollout start are rebui
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from typing import NamedTuple
+
 import chex
 import jax
 import jax.numpy as jnp
@@ -70,14 +73,96 @@ def _normalize(advantages: jax.Array) -> jax.Array:
     return (advantages - advantages.mean()) / (advantages.std() + 1e-8)
 
 
-def make_train(config: TrainConfig, env, env_params):
-    """(init, update_chunk) for `config` on `env`; see the module docstring. Validates before building."""
+def make_loss_fn(config: TrainConfig, agent: tart.Agent, terms: tuple[str, ...] = ("rl", "nce", "vq")):
+    """loss_fn(params, batch, rl_weight, key) -> (loss, (metrics, restart)): Eq. (10) on one minibatch.
+
+    `terms` (static) picks the parts computed: the trainer uses all three in ONE step; the benchmark builds
+    three single-term steps from the same function to compare. batch holds "transition" (T, Bm, ...),
+    "advantages_d/c", "returns_d/c" (T, Bm), "done_ext" (K - 1 + T, Bm) and, with a representation,
+    "obs_ext" (K - 1 + T, Bm, ...). rl_weight () scales L_RL (0 in the warm-up stage).
+    """
+    k = config.history_len
+
+    def rl_loss(params, z: jax.Array, batch: dict):
+        """L_RL: the two clipped PPO terms, the two value losses and the entropy bonuses (Sec. III-D)."""
+        transition: Transition = batch["transition"]
+        logits = agent.apply(params, z, method=tart.Agent.discrete_logits)
+        discrete = distributions.masked_categorical(logits, transition.obs["action_mask"])
+        mean, log_std = agent.apply(params, z, transition.option, transition.code, method=tart.Agent.continuous_params)
+        continuous = distributions.tanh_normal(mean, log_std)
+        value_d, value_c = agent.apply(params, z, transition.option, transition.code, method=tart.Agent.values)
+        loss_d, aux_d = losses.ppo_policy_loss(
+            discrete.log_prob(transition.option), transition.log_prob_d, _normalize(batch["advantages_d"]),
+            config.clip_eps,
+        )  # fmt: skip
+        loss_c, aux_c = losses.ppo_policy_loss(
+            continuous.log_prob_pre_tanh(transition.pre_tanh), transition.log_prob_c,
+            _normalize(batch["advantages_c"]), config.clip_eps,
+        )  # fmt: skip
+        loss_v = losses.value_loss(value_d, transition.value_d, batch["returns_d"], config.clip_eps)
+        loss_v = loss_v + losses.value_loss(value_c, transition.value_c, batch["returns_c"], config.clip_eps)
+        entropy_d, entropy_c = discrete.entropy().mean(), continuous.base_entropy().mean()
+        loss_rl = (
+            loss_d + loss_c + config.value_coef * loss_v
+            - config.entropy_coef_discrete * entropy_d - config.entropy_coef_continuous * entropy_c
+        )  # fmt: skip
+        metrics = {
+            "loss_policy_discrete": loss_d,
+            "loss_policy_continuous": loss_c,
+            "loss_value": loss_v,
+            "entropy_discrete": entropy_d,
+            "entropy_continuous": entropy_c,
+            "approx_kl_discrete": aux_d["approx_kl"],
+            "approx_kl_continuous": aux_c["approx_kl"],
+        }
+        return loss_rl, metrics
+
+    def loss_fn(params, batch: dict, rl_weight: jax.Array, key: jax.Array):
+        transition: Transition = batch["transition"]
+        if config.use_representation:
+            z_ext = agent.apply(params, batch["obs_ext"], method=tart.Agent.encode)  # (K - 1 + T, Bm, Z)
+            z = z_ext[k - 1 :]
+        else:
+            z = agent.apply(params, transition.obs, method=tart.Agent.encode)  # (T, Bm, Z)
+        total, metrics, restart = jnp.float32(0.0), {}, {}
+        if "rl" in terms:
+            loss_rl, metrics = rl_loss(params, z, batch)
+            total = total + rl_weight * loss_rl
+        if config.use_representation and ("nce" in terms or "vq" in terms):
+            loss_rep, (rep_metrics, restart) = tart.representation_loss(
+                agent, params, z_ext, batch["done_ext"], transition.option, transition.pre_tanh, key, terms
+            )
+            total = total + loss_rep
+            metrics |= rep_metrics
+        metrics["loss_total"] = total
+        return total, (metrics, restart)
+
+    return loss_fn
+
+
+class TrainerParts(NamedTuple):
+    """The pieces `make_train` composes, for benchmarks and tests that drive them separately."""
+
+    agent: tart.Agent
+    optimizer: optax.GradientTransformation
+    loss_fn: Callable  # (params, batch, rl_weight, key) -> (loss, (metrics, restart)), all terms
+    init: Callable  # key -> RunnerState
+    env_step: Callable  # (RunnerState, None) -> (RunnerState, Transition): one vmapped decision and env step
+    prepare_data: Callable  # (RunnerState, Transition (T, B)) -> data dict (GAE, extended histories)
+    optimize: Callable  # (RunnerState, data) -> (params, opt_state, metrics, key): the epochs of fused steps
+    finish_update: Callable  # (RunnerState, Transition, params, opt_state, key) -> RunnerState
+    update_chunk: Callable  # RunnerState -> (RunnerState, metrics (updates_per_chunk,))
+
+
+def make_parts(config: TrainConfig, env, env_params) -> TrainerParts:
+    """All pieces of the trainer for `config` on `env` (validated before anything is built)."""
     config.validate()
     k = config.history_len
     agent = tart.Agent(env.num_actions, CONTINUOUS_DIM, config)
     optimizer = optax.chain(optax.clip_by_global_norm(config.max_grad_norm), optax.adam(config.learning_rate))
     reset = jax.vmap(env.reset, (0, None))
     step = jax.vmap(env.step, (0, 0, 0, None))
+    loss_fn = make_loss_fn(config, agent)
 
     def init(key: jax.Array) -> RunnerState:
         key, init_key, reset_key = jax.random.split(key, 3)
@@ -115,53 +200,6 @@ def make_train(config: TrainConfig, env, env_params):
         runner = runner.replace(env_state=env_state, obs=obs, z_past=z_past, episode_start=done, key=key)
         return runner, transition
 
-    def loss_fn(params, batch: dict, rl_weight: jax.Array, key: jax.Array):
-        """Eq. (10) on one minibatch of whole env columns; batch arrays are (T, Bm, ...) / (K-1+T, Bm, ...)."""
-        transition: Transition = batch["transition"]
-        if config.use_representation:
-            z_ext = agent.apply(params, batch["obs_ext"], method=tart.Agent.encode)  # (K - 1 + T, Bm, Z)
-            z = z_ext[k - 1 :]
-        else:
-            z = agent.apply(params, transition.obs, method=tart.Agent.encode)  # (T, Bm, Z)
-        logits = agent.apply(params, z, method=tart.Agent.discrete_logits)
-        discrete = distributions.masked_categorical(logits, transition.obs["action_mask"])
-        mean, log_std = agent.apply(params, z, transition.option, transition.code, method=tart.Agent.continuous_params)
-        continuous = distributions.tanh_normal(mean, log_std)
-        value_d, value_c = agent.apply(params, z, transition.option, transition.code, method=tart.Agent.values)
-        loss_d, aux_d = losses.ppo_policy_loss(
-            discrete.log_prob(transition.option), transition.log_prob_d, _normalize(batch["advantages_d"]),
-            config.clip_eps,
-        )  # fmt: skip
-        loss_c, aux_c = losses.ppo_policy_loss(
-            continuous.log_prob_pre_tanh(transition.pre_tanh), transition.log_prob_c,
-            _normalize(batch["advantages_c"]), config.clip_eps,
-        )  # fmt: skip
-        loss_v = losses.value_loss(value_d, transition.value_d, batch["returns_d"], config.clip_eps)
-        loss_v = loss_v + losses.value_loss(value_c, transition.value_c, batch["returns_c"], config.clip_eps)
-        entropy_d, entropy_c = discrete.entropy().mean(), continuous.base_entropy().mean()
-        loss_rl = (
-            loss_d + loss_c + config.value_coef * loss_v
-            - config.entropy_coef_discrete * entropy_d - config.entropy_coef_continuous * entropy_c
-        )  # fmt: skip
-        metrics = {
-            "loss_policy_discrete": loss_d,
-            "loss_policy_continuous": loss_c,
-            "loss_value": loss_v,
-            "entropy_discrete": entropy_d,
-            "entropy_continuous": entropy_c,
-            "approx_kl_discrete": aux_d["approx_kl"],
-            "approx_kl_continuous": aux_c["approx_kl"],
-        }
-        total, restart = rl_weight * loss_rl, {}
-        if config.use_representation:
-            loss_rep, (rep_metrics, restart) = tart.representation_loss(
-                agent, params, z_ext, batch["done_ext"], transition.option, transition.pre_tanh, key
-            )
-            total = total + loss_rep
-            metrics |= rep_metrics
-        metrics["loss_total"] = total
-        return total, (metrics, restart)
-
     def minibatch_step(carry, inputs):
         params, opt_state, rl_weight = carry
         batch, key = inputs
@@ -184,31 +222,39 @@ def make_train(config: TrainConfig, env, env_params):
             params = tart.restart_dead_codes(params, restart["usage"].sum(0), restart["candidates"][-1])
         return (data, params, opt_state, rl_weight), metrics
 
-    def update(runner: RunnerState, _):
-        runner, trajectory = jax.lax.scan(env_step, runner, None, length=config.rollout_steps)  # (T, B, ...)
+    def prepare_data(runner: RunnerState, trajectory: Transition) -> dict:
+        """GAE per value head and the arrays the loss reads, env axis at 1 (T or K - 1 + T first)."""
         gae = lambda value, next_value: losses.gae(  # noqa: E731
             trajectory.reward, value, next_value, trajectory.terminated, trajectory.done, config.gamma,
             config.gae_lambda,
         )  # fmt: skip
         advantages_d, returns_d = gae(trajectory.value_d, trajectory.next_value_d)
         advantages_c, returns_c = gae(trajectory.value_c, trajectory.next_value_c)
-        obs_ext = jax.tree.map(lambda past, x: jnp.concatenate([past, x]), runner.obs_history, trajectory.obs)
-        done_ext = jnp.concatenate([runner.done_history, trajectory.done])
         data = {
             "transition": trajectory, "advantages_d": advantages_d, "advantages_c": advantages_c,
-            "returns_d": returns_d, "returns_c": returns_c, "done_ext": done_ext,
+            "returns_d": returns_d, "returns_c": returns_c,
+            "done_ext": jnp.concatenate([runner.done_history, trajectory.done]),
         }  # fmt: skip
         if config.use_representation:
-            data["obs_ext"] = obs_ext
+            data["obs_ext"] = jax.tree.map(lambda p, x: jnp.concatenate([p, x]), runner.obs_history, trajectory.obs)
+        return data
+
+    def optimize(runner: RunnerState, data: dict):
+        """num_epochs x num_minibatches fused steps -> (params, opt_state, mean metrics, next key)."""
         rl_weight = (runner.update >= config.warmup_updates).astype(jnp.float32)
         key, epoch_key = jax.random.split(runner.key)
         (_, params, opt_state, _), metrics = jax.lax.scan(
             epoch, (data, runner.params, runner.opt_state, rl_weight), jax.random.split(epoch_key, config.num_epochs)
         )
         metrics = jax.tree.map(jnp.mean, metrics)
-        metrics |= rollout_metrics(trajectory)
         metrics["warmup"] = 1.0 - rl_weight
-        runner = runner.replace(
+        return params, opt_state, metrics, key
+
+    def finish_update(runner: RunnerState, trajectory: Transition, params, opt_state, key) -> RunnerState:
+        """Carry the last K - 1 observations into the next rollout and count the update."""
+        obs_ext = jax.tree.map(lambda p, x: jnp.concatenate([p, x]), runner.obs_history, trajectory.obs)
+        done_ext = jnp.concatenate([runner.done_history, trajectory.done])
+        return runner.replace(
             params=params,
             opt_state=opt_state,
             obs_history=jax.tree.map(lambda x: x[config.rollout_steps :], obs_ext),
@@ -216,7 +262,12 @@ def make_train(config: TrainConfig, env, env_params):
             key=key,
             update=runner.update + 1,
         )
-        return runner, metrics
+
+    def update(runner: RunnerState, _):
+        runner, trajectory = jax.lax.scan(env_step, runner, None, length=config.rollout_steps)  # (T, B, ...)
+        params, opt_state, metrics, key = optimize(runner, prepare_data(runner, trajectory))
+        metrics |= rollout_metrics(trajectory)
+        return finish_update(runner, trajectory, params, opt_state, key), metrics
 
     def rollout_metrics(trajectory: Transition) -> dict:
         ended = trajectory.done.astype(jnp.float32)
@@ -237,7 +288,13 @@ def make_train(config: TrainConfig, env, env_params):
         """`updates_per_chunk` updates; metrics stacked (updates_per_chunk,)."""
         return jax.lax.scan(update, runner, None, length=config.updates_per_chunk)
 
-    return init, update_chunk
+    return TrainerParts(agent, optimizer, loss_fn, init, env_step, prepare_data, optimize, finish_update, update_chunk)
+
+
+def make_train(config: TrainConfig, env, env_params):
+    """(init, update_chunk) for `config` on `env`; see the module docstring. Validates before building."""
+    parts = make_parts(config, env, env_params)
+    return parts.init, parts.update_chunk
 
 
 def make_agent(config: TrainConfig, env) -> tart.Agent:

@@ -185,7 +185,7 @@ def bootstrap_values(agent: Agent, params, obs: dict, z_window_past: jax.Array) 
 
 
 def representation_loss(
-    agent: Agent, params, z_ext: jax.Array, done_ext: jax.Array, option, pre_tanh, key
+    agent: Agent, params, z_ext: jax.Array, done_ext: jax.Array, option, pre_tanh, key, terms=("nce", "vq")
 ) -> tuple[jax.Array, dict]:
     """lambda_NCE * L_NCE (Eq. 6) + lambda_VQ * L_VQ (Eq. 9) on a minibatch of whole env columns.
 
@@ -194,6 +194,7 @@ def representation_loss(
         done_ext: (K - 1 + T, B) bool episode ends of those steps.
         option: (T, B) stored a_d; pre_tanh: (T, B, D) stored pre-tanh a_c (u_c = psi_c(tanh(.))).
         key: PRNG key of the negatives' shuffle and of the codebook-restart candidates.
+        terms: static subset of ("nce", "vq") to compute (each also needs its config switch).
 
     Returns:
         (weighted loss, (metrics, restart)) where restart = {"usage": (M,) assignments per code in this
@@ -211,7 +212,7 @@ def representation_loss(
     flat_h = segments.flatten_time_env(h)
     total, metrics, restart = jnp.float32(0.0), {}, {}
     shuffle_key, restart_key = jax.random.split(key)
-    if config.use_nce:
+    if config.use_nce and "nce" in terms:
         future, future_valid = segments.future_windows(jnp.tanh(pre_tanh), done, k)  # (T, B, K, D), (T, B)
         p = segments.flatten_time_env(agent.apply(params, future, method=Agent.future))
         positives = segments.segment_positive_mask(
@@ -224,7 +225,7 @@ def representation_loss(
         )
         total = total + config.lambda_nce * nce
         metrics |= {"loss_nce": nce, "nce_accuracy": nce_aux["nce_accuracy"]}
-    if config.use_vq:
+    if config.use_vq and "vq" in terms:
         codebook = agent.apply(params, method=Agent.codes)
         q_straight_through, _, index = losses.vq_quantize(flat_h, codebook)
         h_hat = agent.apply(params, q_straight_through, method=Agent.reconstruct)
