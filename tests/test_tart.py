@@ -1,0 +1,181 @@
+"""TART-PPO: probes with known answers, gradient routing of the fused loss, the stored code, warm-up, ablations."""
+
+from __future__ import annotations
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import envs_jax.maze as maze
+from envs_jax import probes
+from tart_jax import ppo, segments, tart
+from tart_jax.config import config_for
+
+pytestmark = pytest.mark.timeout(300)
+
+SMALL = dict(num_envs=16, rollout_steps=8, updates_per_chunk=2, num_epochs=1, num_minibatches=2, warmup_updates=1)
+
+
+def train(env, env_params, config, seed=0, chunks=1):
+    init, update_chunk = ppo.make_train(config, env, env_params)
+    init, update_chunk = jax.jit(init), jax.jit(update_chunk)
+    state = init(jax.random.PRNGKey(seed))
+    history = []
+    for _ in range(chunks):
+        state, metrics = update_chunk(state)
+        history.append(jax.tree.map(np.asarray, metrics))
+    return state, {k: np.concatenate([h[k] for h in history]) for k in history[0]}
+
+
+@pytest.fixture(scope="module")
+def easy_rollouts():
+    """Three TART rollouts on the Easy maze with the initial params (no update in between)."""
+    env, params = maze.make("easy")
+    config = config_for("tart", **SMALL)
+    return (config, *rollout_batch(config, env, params, rollouts=3))
+
+
+def rollout_batch(config, env, env_params, seed=0, rollouts=2):
+    """`rollouts` rollouts with fixed initial params (no update in between); returns parts, runner, data
+    (the runner before the last rollout and that rollout's data)."""
+    parts = ppo.make_parts(config, env, env_params)
+    runner = jax.jit(parts.init)(jax.random.PRNGKey(seed))
+    collect = jax.jit(lambda r: jax.lax.scan(parts.env_step, r, None, length=config.rollout_steps))
+    finish = jax.jit(lambda r, t: parts.finish_update(r, t, r.params, r.opt_state, r.key))
+    for _ in range(rollouts):
+        before = runner
+        runner, trajectory = collect(runner)
+        data = jax.jit(parts.prepare_data)(runner, trajectory)
+        runner = finish(runner, trajectory)
+    return parts, before, data
+
+
+@pytest.mark.parametrize("algo", ["tart", "hppo"])
+def test_solves_the_hybrid_bandit_that_needs_a_c_given_a_d(algo):
+    # decoy_value=1: every option pays at its own heading, so an a_c that ignores a_d is capped at 1/3
+    # (probes.py); random play returns 0.043
+    env, params = probes.make_hybrid_bandit(decoy_value=1.0)
+    config = config_for(algo, num_envs=64, rollout_steps=16, updates_per_chunk=10, learning_rate=1e-3, history_len=1)
+    _, metrics = train(env, params, config, chunks=2)
+    assert metrics["episode_return"][-5:].mean() >= 0.8, metrics["episode_return"]
+
+
+@pytest.mark.parametrize("algo", ["tart", "hppo"])
+def test_solves_the_two_step_probe_whose_a_c_depends_on_the_earlier_a_d(algo):
+    # step 2 must pick the heading of the option taken at step 1; ignoring it caps the return at 1/3
+    env, params = probes.make_two_step_probe()
+    config = config_for(algo, num_envs=64, rollout_steps=16, updates_per_chunk=10, learning_rate=1e-3, history_len=2)
+    _, metrics = train(env, params, config, chunks=3)
+    assert metrics["episode_return"][-5:].mean() >= 0.8, metrics["episode_return"]
+
+
+def test_the_stored_code_and_log_probs_are_reproduced_by_the_loss(easy_rollouts):
+    # with the rollout's params the recomputed contexts pick the stored codes (also across the rollout
+    # boundary, from the carried observations) and every PPO ratio is exactly 1
+    config, parts, runner, data = easy_rollouts
+    transition = data["transition"]
+    agent, k = parts.agent, config.history_len
+    z_ext = agent.apply(runner.params, data["obs_ext"], method=tart.Agent.encode)
+    windows, _ = segments.history_windows(
+        z_ext[k - 1 :], transition.done, k, initial_history=z_ext[: k - 1], initial_done=data["done_ext"][: k - 1]
+    )
+    code, index = tart.select_code(agent, runner.params, windows, transition.option)
+    np.testing.assert_array_equal(index, transition.code_index)
+    np.testing.assert_allclose(code, transition.code, atol=1e-6)
+    assert len(np.unique(np.asarray(index))) > 1  # the check is not vacuous
+    batch = jax.tree.map(lambda x: x[:, : config.envs_per_minibatch], data)
+    _, (metrics, _) = parts.loss_fn(runner.params, batch, jnp.float32(1.0), jax.random.PRNGKey(0))
+    assert abs(float(metrics["approx_kl_discrete"])) < 1e-6 and abs(float(metrics["approx_kl_continuous"])) < 1e-5
+
+
+def test_gradient_routing_of_the_fused_loss(easy_rollouts):
+    config, parts, runner, data = easy_rollouts
+    batch = jax.tree.map(lambda x: x[:, : config.envs_per_minibatch], data)
+
+    def grads(terms):
+        loss_fn = ppo.make_loss_fn(config, parts.agent, terms)
+        return jax.grad(lambda p: loss_fn(p, batch, jnp.float32(1.0), jax.random.PRNGKey(0))[0])(runner.params)
+
+    def norm(tree, module):
+        return float(sum(jnp.sum(jnp.square(leaf)) for leaf in jax.tree.leaves(tree["params"][module])))
+
+    rl, nce, vq = grads(("rl",)), grads(("nce",)), grads(("vq",))
+    # L_RL sees the stored code as data: nothing reaches the codebook or the representation modules
+    for module in ("codebook", "context_projector", "future_projector", "similarity", "psi_d", "psi_c", "decoder"):
+        assert norm(rl, module) == 0.0, module
+    assert norm(rl, "actor") > 0 and norm(rl, "critic") > 0 and norm(rl, "phi") > 0
+    # L_NCE trains phi (through the state history), H, P, psi and W, never the codebook or the policy
+    for module in ("phi", "context_projector", "future_projector", "similarity", "psi_d", "psi_c"):
+        assert norm(nce, module) > 0, module
+    for module in ("codebook", "actor", "critic", "decoder"):
+        assert norm(nce, module) == 0.0, module
+    # L_VQ moves the codebook, the decoder and (straight through / commitment) H, but not P or the policy
+    for module in ("codebook", "decoder", "context_projector", "phi"):
+        assert norm(vq, module) > 0, module
+    for module in ("future_projector", "similarity", "actor", "critic"):
+        assert norm(vq, module) == 0.0, module
+    # the fused loss's gradient is the sum of the three
+    fused = grads(("rl", "nce", "vq"))
+    chex.assert_trees_all_close(fused, jax.tree.map(lambda a, b, c: a + b + c, rl, nce, vq), atol=1e-5)
+
+
+def test_warmup_fits_only_the_representation():
+    env, params = maze.make("easy")
+    config = config_for("tart", **{**SMALL, "updates_per_chunk": 1, "warmup_updates": 1})
+    init, update_chunk = ppo.make_train(config, env, params)
+    update_chunk = jax.jit(update_chunk)
+    state = jax.jit(init)(jax.random.PRNGKey(0))
+    after_warmup, metrics = update_chunk(state)
+    assert float(metrics["warmup"][0]) == 1.0
+    for module in ("actor", "critic"):
+        chex.assert_trees_all_equal(state.params["params"][module], after_warmup.params["params"][module])
+    for module in ("context_projector", "future_projector", "phi"):
+        changed = jax.tree.map(lambda a, b: bool(jnp.any(a != b)), state.params["params"][module],
+                               after_warmup.params["params"][module])  # fmt: skip
+        assert any(jax.tree.leaves(changed)), module
+    after_main, metrics = update_chunk(after_warmup)
+    assert float(metrics["warmup"][0]) == 0.0
+    changed = jax.tree.map(lambda a, b: bool(jnp.any(a != b)), after_warmup.params["params"]["actor"],
+                           after_main.params["params"]["actor"])  # fmt: skip
+    assert any(jax.tree.leaves(changed))
+
+
+@pytest.mark.parametrize(
+    "algo, present, absent",
+    [
+        ("tart", {"codebook", "decoder", "context_projector", "future_projector", "similarity"}, set()),
+        ("tart-no-nce", {"codebook", "context_projector"}, set()),
+        ("tart-no-vq", {"context_projector", "future_projector", "similarity"}, {"codebook", "decoder"}),
+        ("hppo", set(), {"codebook", "decoder", "context_projector", "future_projector", "similarity", "psi_d"}),
+    ],
+)
+def test_ablations_share_the_trainer_and_drop_their_parts(algo, present, absent):
+    env, params = maze.make("easy")
+    config = config_for(algo, **SMALL)
+    state, metrics = train(env, params, config)
+    modules = set(state.params["params"])
+    assert present <= modules and not (absent & modules), modules
+    assert ("loss_nce" in metrics) == config.use_nce and ("loss_vq" in metrics) == config.use_vq
+    assert np.isfinite(metrics["loss_total"]).all()
+
+
+def test_masked_options_are_never_executed_in_training_rollouts(easy_rollouts):
+    _, _, _, data = easy_rollouts
+    transition = data["transition"]
+    chosen_mask = jnp.take_along_axis(transition.obs["action_mask"], transition.option[..., None], axis=-1)
+    assert bool(jnp.all(chosen_mask)) and bool(jnp.any(transition.option != 0))
+
+
+def test_same_seed_gives_bitwise_equal_tart_metrics():
+    env, params = maze.make("easy")
+    config = config_for("tart", **SMALL)
+    init, update_chunk = ppo.make_train(config, env, params)
+    run = jax.jit(lambda key: update_chunk(init(key)))
+    state_a, metrics_a = run(jax.random.PRNGKey(7))
+    state_b, metrics_b = run(jax.random.PRNGKey(7))
+    chex.assert_trees_all_equal(metrics_a, metrics_b)
+    chex.assert_trees_all_equal(state_a.params, state_b.params)
+    _, metrics_c = run(jax.random.PRNGKey(8))
+    assert not np.array_equal(metrics_a["loss_total"], metrics_c["loss_total"])
