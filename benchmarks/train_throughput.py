@@ -1,0 +1,332 @@
+"""Training throughput of the on-device trainer (tart_jax/ppo.py) on the Easy maze, all in one run.
+
+    python benchmarks/train_throughput.py [--quick] [--train-envs 256 1024 4096] [--loop-envs 16 256 1024]
+        [--rollout-steps 32] [--envs-per-minibatch 16] [--chunk-env-steps 16384] [--reps 3] [--fused-steps 20]
+        [--out benchmarks/results/train_throughput.json]
+
+1. TART against H-PPO (same torso, heads and envs): env-steps/s of jit(update_chunk), median of `reps` chunks
+   after a warm-up call, at each of --train-envs.
+2. The fused update (ONE jitted step of grad(L_RL + lambda_NCE L_NCE + lambda_VQ L_VQ), optimizer.update and
+   apply_updates) against three jitted single-term steps called one after another, on one minibatch of env
+   columns cut from a real rollout (the trainer's way).
+3. The on-device loop (update_chunk) against a host loop that dispatches jit(env_step) rollout_steps times,
+   then jit(stack), jit(prepare_data), jit(optimize), jit(finish_update), at each of --loop-envs (TART).
+4. Compile time (first call minus the median steady call) and peak memory: ru_maxrss growth over compile and
+   run, the VmHWM growth of the steady calls alone, and the device's peak_bytes_in_use where it reports one.
+
+Every (algo, num_envs) measurement runs in a fresh process (clean memory peaks, no shared compile state), TART
+and H-PPO one after the other per size; figure 2 runs in the TART process of the smallest --loop-envs, which
+has the rollout compiled. num_minibatches = num_envs / --envs-per-minibatch (default 16, the default config's
+64 envs / 4), so a minibatch is the same T x 16 rows at every size: InfoNCE is quadratic in the minibatch, and
+a fixed 4 minibatches would make its logits 32768 x 32768 at 4096 envs. TART's first 5 updates are its warm-up
+stage (rl_weight = 0), which computes the same terms. One device, no forced host devices.
+"""
+
+from __future__ import annotations
+
+import os
+
+# XLA:CPU's concurrency-optimized scheduler can deadlock on training graphs (experiments/__init__.py); a
+# user's XLA_FLAGS wins. It must be set before jax is imported.
+if "XLA_FLAGS" not in os.environ:
+    os.environ["XLA_FLAGS"] = "--xla_cpu_enable_concurrency_optimized_scheduler=false"
+
+import argparse
+import dataclasses
+import json
+import pathlib
+import resource
+import statistics
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import optax
+from maze_throughput import machine_info, proc_status_kib, reset_peak_rss, run_json, write_json
+
+import envs_jax.maze as maze
+from tart_jax import ppo
+from tart_jax.config import TrainConfig, config_for
+
+ROOT = pathlib.Path(__file__).resolve().parent
+TARGETS = {"tart_over_hppo": 0.7, "fused_over_separate": 1.5, "device_over_host": 1.0, "device_over_host_16": 3.0}
+FORWARDED = ("difficulty", "rollout_steps", "envs_per_minibatch", "chunk_env_steps", "reps", "fused_steps")
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    """Command line (see the module docstring); --quick shrinks every size and repeat count."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="16 envs, T = 8, 2 repeats: checks the script runs")
+    parser.add_argument("--difficulty", default="easy", choices=["easy", "medium", "hard"])
+    parser.add_argument("--train-envs", nargs="+", type=int, default=[256, 1024, 4096], help="figure 1 sizes")
+    parser.add_argument("--loop-envs", nargs="+", type=int, default=[16, 256, 1024], help="figure 3 sizes")
+    parser.add_argument("--rollout-steps", type=int, default=32, help="T of every config")
+    parser.add_argument("--envs-per-minibatch", type=int, default=16, help="env columns per minibatch")
+    parser.add_argument("--chunk-env-steps", type=int, default=16384, help="updates_per_chunk ~ this / (B T)")
+    parser.add_argument("--reps", type=int, default=3, help="timed calls after the warm-up call")
+    parser.add_argument("--fused-steps", type=int, default=20, help="optimizer steps per timed call, figure 2")
+    parser.add_argument("--out", default=str(ROOT / "results" / "train_throughput.json"))
+    # internal: one (algo, num_envs) in a fresh process; FIGURES is "device", "device+host" or "device+host+fused"
+    parser.add_argument("--child", nargs=3, metavar=("ALGO", "NUM_ENVS", "FIGURES"), help=argparse.SUPPRESS)
+    args = parser.parse_args(argv)
+    if args.quick:
+        args.train_envs, args.loop_envs, args.rollout_steps, args.chunk_env_steps = [16], [16], 8, 128
+        args.reps, args.fused_steps = 2, 3
+    return args
+
+
+def train_config(algo: str, num_envs: int, args: argparse.Namespace) -> TrainConfig:
+    """The trainer's default config of `algo` with the benchmark's T, minibatching and chunk length."""
+    return config_for(
+        algo,
+        num_envs=num_envs,
+        rollout_steps=args.rollout_steps,
+        num_minibatches=max(1, num_envs // args.envs_per_minibatch),
+        updates_per_chunk=max(1, args.chunk_env_steps // (num_envs * args.rollout_steps)),
+    )
+
+
+def timed_call(step, state) -> tuple[float, object]:
+    """step(state) -> (state, outputs): wall seconds of one call, blocked on all it returns; the new state."""
+    start = time.perf_counter()
+    state, _ = jax.block_until_ready(step(state))
+    return time.perf_counter() - start, state
+
+
+def time_calls(step, state, reps: int) -> tuple[float, list[float], object]:
+    """Seconds of the first call (compile included) and of `reps` more calls of `step`; the last state."""
+    seconds = []
+    for _ in range(reps + 1):
+        elapsed, state = timed_call(step, state)
+        seconds.append(elapsed)
+    return seconds[0], seconds[1:], state
+
+
+def rate_summary(first: float, seconds: list[float], work: int, unit: str) -> dict:
+    """Median, min and max of `work` / seconds, and the compile time first - median(seconds)."""
+    rates = [work / s for s in seconds]
+    return {
+        f"{unit}_per_s": statistics.median(rates), f"{unit}_per_s_min": min(rates),
+        f"{unit}_per_s_max": max(rates), "first_call_s": first, "call_s": seconds,
+        "compile_s": first - statistics.median(seconds),
+    }  # fmt: skip
+
+
+def repeat(step, times: int):
+    """step(state) -> (state, outputs) applied `times` times from the host; the last outputs."""
+
+    def call(state):
+        for _ in range(times):
+            state, outputs = step(state)
+        return state, outputs
+
+    return call
+
+
+def device_peak_bytes() -> int | None:
+    """peak_bytes_in_use of the default device, where it reports memory stats (XLA:CPU does not)."""
+    stats = jax.local_devices()[0].memory_stats()
+    return None if not stats else stats.get("peak_bytes_in_use")
+
+
+def make_host_loop(parts: ppo.TrainerParts, config: TrainConfig):
+    """The host-loop counterpart of update_chunk, a host rollout (one jitted call per env step), jit(prepare_data)."""
+    env_step, prepare_data, optimize, finish_update = map(
+        jax.jit, (parts.env_step, parts.prepare_data, parts.optimize, parts.finish_update)
+    )
+    stack = jax.jit(lambda steps: jax.tree.map(lambda *x: jnp.stack(x), *steps))  # T x Transition -> (T, B, ...)
+
+    def rollout(runner: ppo.RunnerState):
+        steps = []
+        for _ in range(config.rollout_steps):
+            runner, transition = env_step(runner, None)
+            steps.append(transition)
+        return runner, stack(steps)
+
+    def update(runner: ppo.RunnerState) -> tuple[ppo.RunnerState, None]:
+        runner, trajectory = rollout(runner)
+        params, opt_state, _, key = optimize(runner, prepare_data(runner, trajectory))
+        return finish_update(runner, trajectory, params, opt_state, key), None
+
+    return repeat(update, config.updates_per_chunk), rollout, prepare_data
+
+
+def bench_child(algo: str, num_envs: int, figures: str, args: argparse.Namespace) -> dict:
+    """Figures 1 and 4 of one (algo, num_envs) in this (fresh) process; 3 with "host", 2 with "fused"."""
+    config = train_config(algo, num_envs, args)
+    env, env_params = maze.make(args.difficulty)
+    parts = ppo.make_parts(config, env, env_params)
+    env_steps = config.num_envs * config.rollout_steps * config.updates_per_chunk  # per chunk
+    rss_before_kib = proc_status_kib("VmRSS")
+    runner = jax.jit(parts.init)(jax.random.key(0))
+    update_chunk = jax.jit(parts.update_chunk)
+    first, runner = timed_call(update_chunk, runner)  # the warm-up call: compile + one chunk
+    rss_compile_kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    steady_vmhwm = reset_peak_rss()
+    rss_steady_before_kib = proc_status_kib("VmRSS")
+    seconds = []
+    for _ in range(args.reps):
+        elapsed, runner = timed_call(update_chunk, runner)
+        seconds.append(elapsed)
+    result = {"algo": algo, "config": dataclasses.asdict(config), "env_steps_per_call": env_steps}
+    result["device"] = rate_summary(first, seconds, env_steps, "env_steps")
+    result["memory"] = {
+        "rss_growth_bytes": (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - rss_before_kib) * 1024,
+        "rss_growth_compile_bytes": (rss_compile_kib - rss_before_kib) * 1024,
+        "steady_rss_growth_bytes": (proc_status_kib("VmHWM") - rss_steady_before_kib) * 1024 if steady_vmhwm else None,
+        "device_peak_bytes": device_peak_bytes(),
+    }
+    if "host" in figures:
+        host_chunk, host_rollout, prepare_data = make_host_loop(parts, config)
+        first, seconds, runner = time_calls(host_chunk, runner, args.reps)
+        result["host"] = rate_summary(first, seconds, env_steps, "env_steps")
+        device_rollout = jax.jit(lambda r: jax.lax.scan(parts.env_step, r, None, length=config.rollout_steps))
+        for name, rollout in (("device_rollout", device_rollout), ("host_rollout", host_rollout)):
+            # updates_per_chunk rollouts per timed call: the env steps of a chunk, without its optimization
+            first, seconds, runner = time_calls(repeat(rollout, config.updates_per_chunk), runner, args.reps)
+            result[name] = rate_summary(first, seconds, env_steps, "env_steps")
+        if "fused" in figures:
+            result["fused_update"] = bench_fused(parts, config, runner, device_rollout, prepare_data, args)
+    return result
+
+
+def make_optimizer_step(loss_fn, optimizer: optax.GradientTransformation):
+    """jit((params, opt_state, batch, key) -> (params, opt_state, loss)): grad, optimizer.update, apply_updates."""
+
+    def step(params, opt_state, batch: dict, key: jax.Array):
+        grads, (metrics, _) = jax.grad(loss_fn, has_aux=True)(params, batch, jnp.float32(1.0), key)  # stage 2
+        updates, opt_state = optimizer.update(grads, opt_state, params)
+        return optax.apply_updates(params, updates), opt_state, metrics["loss_total"]
+
+    return jax.jit(step)
+
+
+def bench_fused(parts: ppo.TrainerParts, config: TrainConfig, runner, rollout, prepare_data, args) -> dict:
+    """Figure 2: one fused TART step against its three single-term steps, on one minibatch of a real rollout.
+
+    rollout: jitted runner -> (runner, Transition (T, B, ...)); prepare_data: jit(parts.prepare_data).
+    """
+    key, column_key = jax.random.split(jax.random.key(1))
+    runner, trajectory = rollout(runner)
+    data = prepare_data(runner, trajectory)
+    # the trainer's minibatch: envs_per_minibatch whole env columns, every array has the env axis at 1
+    columns = jax.random.permutation(column_key, config.num_envs)[: config.envs_per_minibatch]
+    batch = jax.tree.map(lambda x: x[:, columns], data)
+    fused = make_optimizer_step(parts.loss_fn, parts.optimizer)
+    separate = [make_optimizer_step(ppo.make_loss_fn(config, parts.agent, (term,)), parts.optimizer) for term in
+                ("rl", "nce", "vq")]  # fmt: skip
+
+    def run(steps):
+        def call(state):
+            params, opt_state = state
+            for _ in range(args.fused_steps):
+                for step in steps:
+                    params, opt_state, loss = step(params, opt_state, batch, key)
+            return (params, opt_state), loss
+
+        return call
+
+    result = {"config": dataclasses.asdict(config), "minibatch_rows": config.rollout_steps * config.envs_per_minibatch}
+    for name, steps in (("fused", [fused]), ("separate", separate)):
+        first, seconds, _ = time_calls(run(steps), (runner.params, runner.opt_state), args.reps)
+        result[name] = rate_summary(first, seconds, args.fused_steps, "updates")
+        result[name]["ms_per_update"] = 1e3 / result[name]["updates_per_s"]
+    result["speedup"] = result["fused"]["updates_per_s"] / result["separate"]["updates_per_s"]
+    return result
+
+
+def child(algo: str, num_envs: int, figures: str, args: argparse.Namespace) -> dict:
+    """bench_child in a fresh process (same flags), so memory peaks and compile caches are its own."""
+    forwarded = [f"--{name.replace('_', '-')}={getattr(args, name)}" for name in FORWARDED]
+    result = run_json([sys.executable, __file__, *forwarded, "--child", algo, str(num_envs), figures])
+    line = f"{algo} {num_envs} envs: {result['device']['env_steps_per_s']:.3g} env-steps/s on device"
+    print(line + (f", {result['host']['env_steps_per_s']:.3g} host loop" if "host" in result else ""), flush=True)
+    return result
+
+
+def verdict(value: float, target: float) -> str:
+    return f"{value:.2f}x (target >= {target}x: {'PASS' if value >= target else 'FAIL'})"
+
+
+def summarize(train: dict, loops: dict, fused: dict) -> dict:
+    """The ratios of the three comparisons, with their PASS / FAIL against TARGETS."""
+    rate = lambda r, part="device": r[part]["env_steps_per_s"]  # noqa: E731
+    summary = {"tart_over_hppo": {n: rate(t["tart"]) / rate(t["hppo"]) for n, t in train.items()}}
+    summary["device_over_host"] = {n: rate(r) / rate(r, "host") for n, r in loops.items()}
+    rollout = {n: rate(r, "device_rollout") / rate(r, "host_rollout") for n, r in loops.items()}
+    summary["device_over_host_rollout"] = rollout
+    summary["fused_over_separate"] = fused["speedup"]
+    summary["verdicts"] = {
+        "tart_over_hppo": {n: verdict(x, TARGETS["tart_over_hppo"]) for n, x in summary["tart_over_hppo"].items()},
+        "fused_over_separate": verdict(fused["speedup"], TARGETS["fused_over_separate"]),
+        "device_over_host": {
+            n: verdict(x, TARGETS["device_over_host_16" if n <= 16 else "device_over_host"])
+            for n, x in summary["device_over_host"].items()
+        },
+    }
+    return summary
+
+
+def print_report(machine: dict, train: dict, loops: dict, fused: dict, summary: dict) -> None:
+    """Tables of figures 1-4 and the verdicts."""
+    print(f"\nmachine: nproc={machine['nproc']}, cpu={machine['cpu_model']}, jax {machine['jax_version']}, ", end="")
+    print(f"devices={machine['jax_devices']}, XLA_FLAGS={machine['xla_flags']!r}")
+    cell = lambda r: f"{r['env_steps_per_s']:.3g} ({r['env_steps_per_s_min']:.3g}-{r['env_steps_per_s_max']:.3g})"  # noqa: E731
+    mib = lambda b: "-" if b is None else f"{b / 2**20:.0f}"  # noqa: E731
+    print("\n1. training env-steps/s, median (min-max); 4. compile s, peak RSS growth MiB (compile+run / steady)")
+    print(f"{'envs':>6} {'minibatches':>11} {'algo':>5} {'env-steps/s':>26} ", end="")
+    print(f"{'compile s':>9} {'RSS MiB':>11} {'dev MiB':>7}")
+    for n, pair in train.items():
+        for algo, r in pair.items():
+            memory = r["memory"]
+            rss = f"{mib(memory['rss_growth_bytes'])} / {mib(memory['steady_rss_growth_bytes'])}"
+            print(f"{n:>6} {r['config']['num_minibatches']:>11} {algo:>5} {cell(r['device']):>26} ", end="")
+            print(f"{r['device']['compile_s']:>9.1f} {rss:>11} {mib(memory['device_peak_bytes']):>7}")
+        print(f"{'':>6} TART / H-PPO: {summary['verdicts']['tart_over_hppo'][n]}")
+    print(f"\n2. one minibatch of {fused['minibatch_rows']} rows (T x env columns), ms per combined update")
+    for name in ("fused", "separate"):
+        r = fused[name]
+        print(f"{name:>9}: {r['ms_per_update']:.2f} ms ({r['updates_per_s']:.3g} updates/s), ", end="")
+        print(f"compile {r['compile_s']:.1f} s")
+    print(f"fused / separate: {summary['verdicts']['fused_over_separate']}")
+    print("\n3. TART env-steps/s: on-device update_chunk against one jitted call per env step (host loop)")
+    print(f"{'envs':>6} {'on device':>26} {'host loop':>26} {'ratio':>30} {'rollout only: ratio':>20}")
+    for n, r in loops.items():
+        ratio = summary["verdicts"]["device_over_host"][n]
+        print(f"{n:>6} {cell(r['device']):>26} {cell(r['host']):>26} {ratio:>30} ", end="")
+        print(f"{summary['device_over_host_rollout'][n]:>19.2f}x")
+
+
+def main() -> None:
+    """Children per (size, algo) for figures 1, 3, 4, then figure 2 here, then the report and the JSON."""
+    args = parse_args()
+    if args.child:
+        algo, num_envs, figures = args.child
+        print(json.dumps(bench_child(algo, int(num_envs), figures, args)))
+        return
+    machine = machine_info()
+    if "force_host_platform_device_count" in machine["xla_flags"]:
+        print("warning: XLA_FLAGS forces host devices; the figures are meant for one device", file=sys.stderr)
+    start = time.perf_counter()
+    train, loops = {}, {}
+    for num_envs in sorted(set(args.train_envs) | set(args.loop_envs)):
+        algos = ("tart", "hppo") if num_envs in args.train_envs else ("tart",)
+        figures = "device+host" if num_envs in args.loop_envs else "device"
+        figures += "+fused" if num_envs == min(args.loop_envs) else ""  # in a process that has the rollout jitted
+        results = {algo: child(algo, num_envs, figures if algo == "tart" else "device", args) for algo in algos}
+        if num_envs in args.train_envs:
+            train[num_envs] = results
+        if num_envs in args.loop_envs:
+            loops[num_envs] = results["tart"]
+    fused = loops[min(args.loop_envs)].pop("fused_update")
+    summary = summarize(train, loops, fused)
+    print_report(machine, train, loops, fused, summary)
+    settings = {k: v for k, v in vars(args).items() if k not in ("out", "child")}
+    results = {"train": train, "host_loop": loops, "fused_update": fused, "summary": summary}
+    write_json(pathlib.Path(args.out), {"machine": machine, "settings": settings, "results": results})
+    print(f"wall time {time.perf_counter() - start:.0f} s; wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
