@@ -54,6 +54,7 @@ class TrainConfig:
     codebook_restart: bool = True  # move codes no context chose in an epoch onto batch contexts (our remedy
     # against codebook collapse; False = the paper's plain VQ, which collapses to 1 code on the Easy maze)
     temperature: float = 0.1  # tau of sim(x, y) = x^T W y / tau (our choice, the usual InfoNCE value)
+    nce_envs: int = 16  # env columns per InfoNCE batch (T * nce_envs segments; bounds the N x N similarity)
     positive_window: int = 1  # segments up to this many steps apart in one episode are positives (TACO-style)
     vq_beta: float = 0.25  # beta, the commitment weight of Eq. (9) (van den Oord et al. 2017's value)
     lambda_nce: float = 0.1  # lambda_NCE of Eq. (10) (our choice: NCE's gradient stays below the PPO terms)
@@ -83,7 +84,7 @@ class TrainConfig:
         """Raise ValueError naming the field of a bad value; returns self."""
         positive = (
             "num_envs", "rollout_steps", "updates_per_chunk", "num_epochs", "num_minibatches", "channels",
-            "state_dim", "hidden", "history_len", "action_embed_dim", "code_dim", "num_codes",
+            "state_dim", "hidden", "history_len", "action_embed_dim", "code_dim", "num_codes", "nce_envs",
         )  # fmt: skip
         for name in positive:
             if getattr(self, name) < 1:
@@ -105,7 +106,10 @@ class TrainConfig:
             raise ValueError("use_nce and use_vq need use_representation=True (H-PPO has no representation)")
         if self.history_len > self.rollout_steps:
             raise ValueError(f"history_len = {self.history_len} must be <= rollout_steps = {self.rollout_steps}")
-        _ = self.envs_per_minibatch
+        if self.envs_per_minibatch % min(self.nce_envs, self.envs_per_minibatch):
+            raise ValueError(
+                f"envs per minibatch = {self.envs_per_minibatch} is not divisible by nce_envs = {self.nce_envs}"
+            )
         return self
 
 

@@ -214,15 +214,9 @@ def representation_loss(
     shuffle_key, restart_key = jax.random.split(key)
     if config.use_nce and "nce" in terms:
         future, future_valid = segments.future_windows(jnp.tanh(pre_tanh), done, k)  # (T, B, K, D), (T, B)
-        p = segments.flatten_time_env(agent.apply(params, future, method=Agent.future))
-        positives = segments.segment_positive_mask(
-            num_steps, num_envs, segments.episode_ids(done), future_valid, config.positive_window
-        )
-        shuffled = segments.shuffle_negatives(shuffle_key, p, jnp.ravel(future_valid), positives, flat_h)
+        p = agent.apply(params, future, method=Agent.future)  # (T, B, code_dim)
         w = agent.apply(params, method=Agent.bilinear_w)
-        nce, nce_aux = losses.info_nce(
-            shuffled.anchors, shuffled.candidates, w, config.temperature, shuffled.positive_mask, shuffled.valid
-        )
+        nce, nce_aux = grouped_info_nce(h, p, future_valid, segments.episode_ids(done), w, config, shuffle_key)
         total = total + config.lambda_nce * nce
         metrics |= {"loss_nce": nce, "nce_accuracy": nce_aux["nce_accuracy"]}
     if config.use_vq and "vq" in terms:
@@ -238,6 +232,43 @@ def representation_loss(
             "candidates": jax.lax.stop_gradient(flat_h[rows]),
         }
     return total, (metrics, restart)
+
+
+def grouped_info_nce(
+    h: jax.Array, p: jax.Array, valid: jax.Array, episode_id: jax.Array, w: jax.Array, config: TrainConfig, key
+) -> tuple[jax.Array, dict]:
+    """InfoNCE (Eq. 6) over blocks of `nce_envs` env columns: each block's T * nce_envs segments are one batch.
+
+    Negatives come from the other steps and envs of the block; positives add the adjacent segments of the same
+    episode; the block is shuffled (Sec. III-B). Blocks bound the (N, N) similarity matrix, whose cost would
+    otherwise grow with the square of the PPO minibatch (8192 segments at 1024 envs and 4 minibatches).
+
+    Args:
+        h, p: (T, B, D) contexts and futures; valid, episode_id: (T, B); w: (D, D); key: PRNG key.
+
+    Returns:
+        (loss, aux): the mean over all counted anchors of all blocks, and the pooled "nce_accuracy".
+    """
+    num_steps, num_envs = valid.shape
+    group = min(config.nce_envs, num_envs)
+    if num_envs % group:
+        raise ValueError(f"a minibatch of {num_envs} envs is not divisible into InfoNCE blocks of nce_envs = {group}")
+    num_groups = num_envs // group
+    split = lambda x: jnp.moveaxis(x.reshape((num_steps, num_groups, group, *x.shape[2:])), 1, 0)  # noqa: E731
+
+    def block(h, p, valid, episode_id, key):
+        positives = segments.segment_positive_mask(num_steps, group, episode_id, valid, config.positive_window)
+        flat = segments.flatten_time_env
+        shuffled = segments.shuffle_negatives(key, flat(p), jnp.ravel(valid), positives, flat(h))
+        loss, aux = losses.info_nce(
+            shuffled.anchors, shuffled.candidates, w, config.temperature, shuffled.positive_mask, shuffled.valid
+        )
+        return loss, aux["nce_accuracy"], aux["num_valid"].astype(jnp.float32)
+
+    keys = jax.random.split(key, num_groups)
+    loss, accuracy, counted = jax.vmap(block)(split(h), split(p), split(valid), split(episode_id), keys)
+    weights = counted / jnp.maximum(counted.sum(), 1.0)
+    return jnp.sum(weights * loss), {"nce_accuracy": jnp.sum(weights * accuracy), "num_valid": counted.sum()}
 
 
 def restart_dead_codes(params, usage: jax.Array, candidates: jax.Array):
