@@ -179,3 +179,34 @@ def test_same_seed_gives_bitwise_equal_tart_metrics():
     chex.assert_trees_all_equal(state_a.params, state_b.params)
     _, metrics_c = run(jax.random.PRNGKey(8))
     assert not np.array_equal(metrics_a["loss_total"], metrics_c["loss_total"])
+
+
+def test_grouped_info_nce_is_the_count_weighted_mean_of_per_block_info_nce():
+    from tart_jax import losses
+
+    num_steps, num_envs, dim = 6, 4, 3
+    keys = jax.random.split(jax.random.PRNGKey(0), 4)
+    h = jax.random.normal(keys[0], (num_steps, num_envs, dim))
+    p = jax.random.normal(keys[1], (num_steps, num_envs, dim))
+    done = jax.random.bernoulli(keys[2], 0.2, (num_steps, num_envs))
+    valid = jax.random.bernoulli(keys[3], 0.8, (num_steps, num_envs))
+    ids, w = segments.episode_ids(done), jnp.eye(dim) * 0.7
+
+    def direct(columns):
+        n = len(columns)
+        positives = segments.segment_positive_mask(num_steps, n, ids[:, columns], valid[:, columns], 1)
+        flat = segments.flatten_time_env
+        loss, aux = losses.info_nce(flat(h[:, columns]), flat(p[:, columns]), w, 0.1, positives,
+                                    jnp.ravel(valid[:, columns]))  # fmt: skip
+        return float(loss), float(aux["num_valid"])
+
+    whole = config_for("tart", nce_envs=4, temperature=0.1)
+    loss, aux = tart.grouped_info_nce(h, p, valid, ids, w, whole, jax.random.PRNGKey(1))
+    assert float(loss) == pytest.approx(direct([0, 1, 2, 3])[0], rel=1e-5)
+    halves = config_for("tart", nce_envs=2, temperature=0.1)
+    loss, aux = tart.grouped_info_nce(h, p, valid, ids, w, halves, jax.random.PRNGKey(1))
+    (first, n_first), (second, n_second) = direct([0, 1]), direct([2, 3])
+    assert float(loss) == pytest.approx((first * n_first + second * n_second) / (n_first + n_second), rel=1e-5)
+    assert float(aux["num_valid"]) == n_first + n_second
+    with pytest.raises(ValueError, match="nce_envs = 3"):
+        config_for("tart", num_envs=64, num_minibatches=4, nce_envs=3)
