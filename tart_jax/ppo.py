@@ -47,7 +47,7 @@ class Transition:
     value_d: jax.Array
     value_c: jax.Array
     next_value_d: jax.Array  # V_d(s_{t+1}), from info["final_obs"] where the episode ended
-    next_value_c: jax.Array  # E_{a_d}[V_c(s_{t+1}, a_d, q)], idem
+    next_value_c: jax.Array  # V_c's bootstrap at info["final_obs"] (tart.bootstrap_values); used where done
     reward: jax.Array
     terminated: jax.Array
     done: jax.Array
@@ -67,6 +67,17 @@ class RunnerState:
     done_history: jax.Array  # (K - 1, B) bool their episode ends (True before the first rollout)
     key: jax.Array
     update: jax.Array  # int32: updates done (warm-up included)
+
+
+def continuous_next_values(trajectory: Transition) -> jax.Array:
+    """The V_c(s_{t+1}, a_{t+1,d}, q_{t+1}) that GAE bootstraps pi_c's advantage from, (T, B).
+
+    Within an episode it is the V_c of the option and code actually taken at t + 1 (so the GAE sum of V_c
+    telescopes as usual); where the episode ended, and at the rollout's last step, it is the final-observation
+    bootstrap of `tart.bootstrap_values`.
+    """
+    taken_next = jnp.concatenate([trajectory.value_c[1:], trajectory.next_value_c[-1:]])
+    return jnp.where(trajectory.done, trajectory.next_value_c, taken_next)
 
 
 def _normalize(advantages: jax.Array) -> jax.Array:
@@ -190,7 +201,7 @@ def make_parts(config: TrainConfig, env, env_params) -> TrainerParts:
         )
         z_past = decision["z_window"][:, 1:]
         # bootstrap from the finished episode's last observation (only termination zeroes it, in gae)
-        next_value_d, next_value_c = tart.bootstrap_values(agent, runner.params, info["final_obs"], z_past)
+        next_value_d, next_value_c = tart.bootstrap_values(agent, runner.params, info["final_obs"])
         done = terminated | truncated
         transition = Transition(
             runner.obs, decision["option"], decision["pre_tanh"], decision["code"], decision["code_index"],
@@ -229,7 +240,7 @@ def make_parts(config: TrainConfig, env, env_params) -> TrainerParts:
             config.gae_lambda,
         )  # fmt: skip
         advantages_d, returns_d = gae(trajectory.value_d, trajectory.next_value_d)
-        advantages_c, returns_c = gae(trajectory.value_c, trajectory.next_value_c)
+        advantages_c, returns_c = gae(trajectory.value_c, continuous_next_values(trajectory))
         data = {
             "transition": trajectory, "advantages_d": advantages_d, "advantages_c": advantages_c,
             "returns_d": returns_d, "returns_c": returns_c,

@@ -161,27 +161,19 @@ def act(
     }  # fmt: skip
 
 
-def bootstrap_values(agent: Agent, params, obs: dict, z_window_past: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """V_d(s') and E_{a_d ~ pi_d(s')}[V_c(s', a_d, q(s', a_d))] at the next state s' (B,) each.
+def bootstrap_values(agent: Agent, params, obs: dict) -> tuple[jax.Array, jax.Array]:
+    """Values at a state s' the rollout cannot continue from (an episode's last observation, the rollout end).
 
-    V_c depends on the next step's a_d and code; averaging over the (few) valid options with pi_d's
-    probabilities, each with its deterministic code, bootstraps with no extra sampling noise. H-PPO's
-    V_c(s') does not depend on them.
+    Returns (V_d(s'), V_c-bootstrap(s')), each (B,). V_c(s', a', q') needs the next option and code, which are
+    never drawn there; since E_{a' ~ pi_d}[V_c(s', a', q')] and V_d(s') estimate the same return, V_d(s')
+    stands in for it (H-PPO's V_c(s') needs neither and is used as is). Inside a rollout the GAE of V_c
+    bootstraps from the V_c of the step actually taken next (`ppo.continuous_next_values`).
     """
     z = agent.apply(params, obs, method=Agent.encode)
-    num_envs = z.shape[0]
-    if not agent.config.conditions_on_code:
-        no_option, no_code = jnp.zeros((num_envs,), jnp.int32), jnp.zeros((num_envs, 0), jnp.float32)
-        return agent.apply(params, z, no_option, no_code, method=Agent.values)
-    z_window = jnp.concatenate([z_window_past, z[:, None]], axis=1)
-    logits = agent.apply(params, z, method=Agent.discrete_logits)
-    probs = jax.nn.softmax(distributions.masked_categorical(logits, obs["action_mask"]).logits, axis=-1)  # (B, A)
-    options = jnp.broadcast_to(jnp.arange(agent.num_actions)[:, None], (agent.num_actions, num_envs))  # (A, B)
-    windows = jnp.broadcast_to(z_window, (agent.num_actions, *z_window.shape))
-    codes, _ = select_code(agent, params, windows, options)  # (A, B, code_dim)
-    tiled_z = jnp.broadcast_to(z, (agent.num_actions, *z.shape))
-    value_d, value_c = agent.apply(params, tiled_z, options, codes, method=Agent.values)  # (A, B)
-    return value_d[0], jnp.sum(probs.T * value_c, axis=0)
+    no_option = jnp.zeros(z.shape[:-1], jnp.int32)
+    no_code = jnp.zeros((*z.shape[:-1], agent.config.code_dim if agent.config.conditions_on_code else 0))
+    value_d, value_c = agent.apply(params, z, no_option, no_code, method=Agent.values)
+    return value_d, (value_d if agent.config.conditions_on_code else value_c)
 
 
 def representation_loss(

@@ -210,3 +210,14 @@ def test_grouped_info_nce_is_the_count_weighted_mean_of_per_block_info_nce():
     assert float(aux["num_valid"]) == n_first + n_second
     with pytest.raises(ValueError, match="nce_envs = 3"):
         config_for("tart", num_envs=64, num_minibatches=4, nce_envs=3)
+
+
+def test_continuous_next_values_follow_the_taken_step_and_bootstrap_at_episode_ends():
+    # env 0: an episode ends at t=1; env 1 runs through the rollout end
+    value_c = jnp.array([[1.0, 10.0], [2.0, 20.0], [3.0, 30.0]])
+    final = jnp.array([[-1.0, -10.0], [-2.0, -20.0], [-3.0, -30.0]])
+    done = jnp.array([[False, False], [True, False], [False, False]])
+    fields = {name: None for name in ppo.Transition.__dataclass_fields__}
+    transition = ppo.Transition(**{**fields, "value_c": value_c, "next_value_c": final, "done": done})
+    expected = [[2.0, 20.0], [-2.0, 30.0], [-3.0, -30.0]]
+    np.testing.assert_array_equal(ppo.continuous_next_values(transition), expected)
