@@ -6,6 +6,7 @@ import chex
 import jax
 import numpy as np
 import pytest
+from train_helpers import train
 
 import envs_jax.maze as maze
 from envs_jax import probes
@@ -13,17 +14,6 @@ from tart_jax import ppo
 from tart_jax.config import TrainConfig, config_for
 
 pytestmark = pytest.mark.timeout(300)
-
-
-def train(env, env_params, config, seed=0, chunks=1):
-    init, update_chunk = ppo.make_train(config, env, env_params)
-    init, update_chunk = jax.jit(init), jax.jit(update_chunk)
-    state = init(jax.random.PRNGKey(seed))
-    history = []
-    for _ in range(chunks):
-        state, metrics = update_chunk(state)
-        history.append(jax.tree.map(np.asarray, metrics))
-    return state, {k: np.concatenate([h[k] for h in history]) for k in history[0]}
 
 
 @pytest.mark.parametrize(

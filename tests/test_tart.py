@@ -7,6 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from train_helpers import train
 
 import envs_jax.maze as maze
 from envs_jax import probes
@@ -16,17 +17,6 @@ from tart_jax.config import config_for
 pytestmark = pytest.mark.timeout(300)
 
 SMALL = dict(num_envs=16, rollout_steps=8, updates_per_chunk=2, num_epochs=1, num_minibatches=2, warmup_updates=1)
-
-
-def train(env, env_params, config, seed=0, chunks=1):
-    init, update_chunk = ppo.make_train(config, env, env_params)
-    init, update_chunk = jax.jit(init), jax.jit(update_chunk)
-    state = init(jax.random.PRNGKey(seed))
-    history = []
-    for _ in range(chunks):
-        state, metrics = update_chunk(state)
-        history.append(jax.tree.map(np.asarray, metrics))
-    return state, {k: np.concatenate([h[k] for h in history]) for k in history[0]}
 
 
 @pytest.fixture(scope="module")
