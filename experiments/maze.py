@@ -1,0 +1,421 @@
+"""Train TART (or an ablation, or H-PPO) on the budgeted maze over several seeds, pick each seed's best
+checkpoint on the validation layouts, and report it on the unseen test layouts.
+
+    python -m experiments.maze --seeds 5 --difficulty easy --algo tart
+    python -m experiments.maze --preset paper --difficulty hard --algo hppo --total-steps 20000000
+    python -m experiments.maze --name easy-tart --resume          # continue the latest checkpoint
+
+Presets give the defaults, the command line overrides them: `default` (Easy learned in minutes on a
+laptop CPU), `paper` (Learn-to-Follow's ~5M-parameter ResNet, 1024 envs, 20M steps: for GPUs) and `tiny`
+(seconds, for tests). Trainer fields are set with `--train.<field>` (`--train.num-envs 32`).
+
+**Which train fields follow `--algo`**: a field keeps the value you set (the preset's value counts as
+not set); every field you did not set comes from `config_for(algo)`, i.e. the algorithm's switches win
+over the preset (H-PPO gets `warmup_updates=0` and no representation under every preset), and your own
+values win over both (`--algo tart --train.use-nce False` is TART w/o L_NCE).
+
+Outputs in `<out_dir>/<name>/`: config.json, curves.npz/csv (per seed per update), eval.npz/csv (the
+validation evaluations), final_metrics.npz/csv (per-seed test metrics of the best checkpoints),
+summary.json (mean, std, IQM, 95 % bootstrap CI across seeds), learning_curve.png, heatmap.png and
+checkpoints/ (orbax, at every validation evaluation).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Literal, NamedTuple
+
+import jax
+import numpy as np
+import tyro
+
+import envs_jax.maze as maze
+from envs_jax.maze import render
+from experiments import checkpointing, reporting, seeds
+from experiments.progress import NonFiniteError, Progress, check_finite
+from tart_jax import evaluate as evaluation
+from tart_jax import ppo
+from tart_jax.config import TrainConfig, config_for
+
+
+@dataclasses.dataclass(frozen=True)
+class ExperimentConfig:
+    """One maze experiment: several seeds of one algorithm on one difficulty."""
+
+    seeds: int = 5  # independent training runs; seed i uses PRNGKey(seed + i)
+    difficulty: Literal["easy", "medium", "hard"] = "easy"  # maze difficulty (paper Sec. IV-A)
+    algo: Literal["tart", "tart-no-nce", "tart-no-vq", "hppo"] = "tart"  # algorithm of Table I (sets train switches)
+    total_steps: int | None = None  # env steps per seed (None: the preset's), rounded up to whole chunks
+    preset: Literal["default", "paper", "tiny"] = "default"  # the defaults this config started from
+    name: str | None = None  # run directory name under out_dir (None: "<difficulty>-<algo>")
+    out_dir: str = "runs"  # parent directory of run directories
+    resume: bool = False  # continue the run directory's latest checkpoint (a new run if it has none)
+    eval_every: int = 5  # chunks between validation evaluations (each one also saves a checkpoint)
+    eval_episodes: int = 128  # episodes per seed of every validation and of the final test evaluation
+    num_devices: int | None = None  # devices the seeds are spread over (None: all local devices)
+    seed: int = 0  # base seed
+    train: TrainConfig = TrainConfig()  # trainer hyperparameters (the algo rule of the module docstring applies)
+
+
+# Preset -> ExperimentConfig fields and TrainConfig overrides (the rest: the dataclasses' defaults).
+PRESETS: dict[str, dict] = {
+    # 5 Easy seeds in 6 (idle) to 12 (busy) minutes on a 2-core laptop CPU (README: 30 to 60 s per chunk of
+    # 5 seeds, 50 to 80 s compiling); the seeds solve Easy's validation layouts after 3-4 chunks
+    "default": {"total_steps": 10 * 20_480, "eval_every": 2, "eval_episodes": 128, "train": {}},
+    # the paper's scale (Sec. IV-A: Learn-to-Follow's ResNet, ~5M parameters; 20M steps), for GPUs
+    "paper": {
+        "total_steps": 20_000_000,
+        "eval_every": 3,
+        "eval_episodes": 1024,
+        "train": {
+            "num_envs": 1024,
+            "rollout_steps": 64,
+            "channels": 64,
+            "num_blocks": 8,
+            "state_dim": 512,
+            "hidden": 512,
+        },
+    },
+    # a smoke run of seconds (plus compiling), for tests
+    "tiny": {
+        "total_steps": 4 * 64,
+        "eval_every": 1,
+        "eval_episodes": 8,
+        "train": {
+            "num_envs": 8,
+            "rollout_steps": 8,
+            "updates_per_chunk": 2,
+            "num_epochs": 1,
+            "num_minibatches": 2,
+            "warmup_updates": 1,
+        },
+    },
+}
+# fields that do not change what a run computes: they may differ between a run and its --resume
+RESUMABLE_FIELDS = ("resume", "total_steps", "out_dir", "num_devices")
+EXCLUDED_METRICS = ("layout",)  # evaluate's episode fields that are no metric (the mean layout index)
+# first rows of the summary table, in this order (the others follow in evaluate's order)
+LEADING_METRICS = tuple(
+    "success time_to_goal coverage penetrations_used boosts_used option_share_0 option_share_1 option_share_2 "
+    "code_perplexity dead_codes".split()
+)
+
+
+class ConfigError(ValueError):
+    """A bad experiment setting, found before anything is compiled (the CLI prints it and exits 2)."""
+
+
+def preset_config(preset: str = "default", **fields) -> ExperimentConfig:
+    """The ExperimentConfig of `preset` with `fields` on top (`train` may be a TrainConfig or a dict of fields)."""
+    spec = PRESETS[preset]
+    train = fields.pop("train", {})
+    if isinstance(train, TrainConfig):
+        train = {f.name: getattr(train, f.name) for f in dataclasses.fields(TrainConfig)}
+    values = {key: value for key, value in spec.items() if key != "train"}
+    return ExperimentConfig(preset=preset, train=TrainConfig(**{**spec["train"], **train}), **{**values, **fields})
+
+
+def resolve_train(algo: str, train: TrainConfig, preset: str) -> TrainConfig:
+    """The train config `algo` runs: fields equal to the preset's follow config_for(algo); see the docstring."""
+    base, preset_train, algo_train = TrainConfig(), preset_config(preset).train, config_for(algo)
+    switches = {f.name for f in dataclasses.fields(TrainConfig) if getattr(algo_train, f.name) != getattr(base, f.name)}
+    preset_fields = {
+        f.name: getattr(preset_train, f.name)
+        for f in dataclasses.fields(TrainConfig)
+        if f.name not in switches and getattr(preset_train, f.name) != getattr(base, f.name)
+    }
+    user_fields = {
+        f.name: getattr(train, f.name)
+        for f in dataclasses.fields(TrainConfig)
+        if getattr(train, f.name) != getattr(preset_train, f.name)
+    }
+    try:
+        return config_for(algo, **{**preset_fields, **user_fields})
+    except ValueError as error:
+        raise ConfigError(f"train: {error}") from None
+
+
+def resolve(config: ExperimentConfig) -> ExperimentConfig:
+    """Fill the None fields, apply the algo rule and validate everything (ConfigError naming the field)."""
+    preset = preset_config(config.preset)
+    total_steps = preset.total_steps if config.total_steps is None else config.total_steps
+    for name, value in (
+        ("seeds", config.seeds),
+        ("eval_every", config.eval_every),
+        ("eval_episodes", config.eval_episodes),
+        ("total_steps", total_steps),
+    ):
+        if value < 1:
+            raise ConfigError(f"{name} must be >= 1, got {value}")
+    name = config.name or f"{config.difficulty}-{config.algo}"
+    if name in ("", ".", "..") or Path(name).name != name:
+        raise ConfigError(f"name must be a plain directory name, got {name!r}")
+    num_devices = seeds.available_devices() if config.num_devices is None else config.num_devices
+    if not 1 <= num_devices <= seeds.available_devices():
+        raise ConfigError(f"num_devices must be in [1, {seeds.available_devices()}] (local devices), got {num_devices}")
+    train = resolve_train(config.algo, config.train, config.preset)
+    return dataclasses.replace(config, total_steps=total_steps, name=name, num_devices=num_devices, train=train)
+
+
+def flat_config(config: ExperimentConfig) -> dict:
+    """{"seeds": 5, ..., "train.num_envs": 64, ...} as JSON would store it."""
+    values = json.loads(json.dumps(dataclasses.asdict(config)))
+    train = values.pop("train")
+    return values | {f"train.{key}": value for key, value in train.items()}
+
+
+def check_run_dir(config: ExperimentConfig, run_dir: Path) -> None:
+    """Refuse to overwrite a run with checkpoints unless resuming; on resume, the config must match."""
+    has_checkpoints = checkpointing.has_checkpoints(run_dir / "checkpoints")
+    if has_checkpoints and not config.resume:
+        raise ConfigError(f"{run_dir} already holds checkpoints: pass --resume to continue it or --name for a new run")
+    if has_checkpoints and (run_dir / "config.json").exists():
+        saved = json.loads((run_dir / "config.json").read_text())
+        saved_train = saved.pop("train", {})
+        saved |= {f"train.{key}": value for key, value in saved_train.items()}
+        requested = flat_config(config)
+        differing = [
+            f"{key}: saved {saved.get(key)!r}, requested {requested.get(key)!r}"
+            for key in sorted(set(saved) | set(requested))
+            if key not in RESUMABLE_FIELDS and saved.get(key) != requested.get(key)
+        ]
+        if differing:
+            raise ConfigError(
+                f"--resume: the config differs from {run_dir / 'config.json'}:\n  " + "\n  ".join(differing)
+            )
+
+
+class Trainer(NamedTuple):
+    """The compiled, seed-sharded functions of one experiment (padded seed axis first everywhere)."""
+
+    mesh: seeds.SeedMesh
+    init: Callable  # keys (P, 2) -> RunnerState
+    update_chunk: Callable  # RunnerState -> (RunnerState, metrics (P, updates_per_chunk))
+    evaluate: dict[str, Callable]  # split -> (params, keys (P, 2)) -> evaluate's result
+    template: ppo.RunnerState  # shapes and dtypes of the real seeds' runner states (S, ...)
+    test_walls: np.ndarray  # bool (L, H, W) of the test layouts (for the heatmap)
+
+
+def build_trainer(config: ExperimentConfig, make_train: Callable = ppo.make_train) -> Trainer:
+    """The sharded init / update_chunk on the training layouts and evaluate on "val" and "test" (a resolved
+    config); jitted, compiled on first call."""
+    env, train_params = maze.make(config.difficulty, split="train")
+    init, update_chunk = make_train(config.train, env, train_params)
+    mesh = seeds.SeedMesh(config.seeds, config.num_devices)
+    evaluate, split_params = {}, {}
+    for split in ("val", "test"):
+        _, split_params[split] = maze.make(config.difficulty, split=split)
+        evaluate[split] = mesh.map(
+            evaluation.make_evaluate(config.train, env, split_params[split], config.eval_episodes), num_args=2
+        )
+    template = jax.eval_shape(jax.vmap(init), seed_keys(config, 0))
+    walls = np.asarray(split_params["test"].walls)
+    return Trainer(mesh, mesh.map(init), mesh.map(update_chunk), evaluate, template, walls)
+
+
+def chunking(config: ExperimentConfig) -> tuple[int, int]:
+    """(env steps per seed per chunk, chunks): total_steps rounded up to whole chunks."""
+    chunk_steps = config.train.batch_size * config.train.updates_per_chunk
+    return chunk_steps, math.ceil(config.total_steps / chunk_steps)
+
+
+def seed_keys(config: ExperimentConfig, stream: int | None) -> np.ndarray:
+    """(S, 2) keys: PRNGKey(seed + i) for training (stream None or 0), folded with `stream` for evaluations."""
+    keys = [jax.random.PRNGKey(config.seed + i) for i in range(config.seeds)]
+    if stream:
+        keys = [jax.random.fold_in(key, stream) for key in keys]
+    return np.stack([np.asarray(key) for key in keys])
+
+
+def evaluate_seeds(trainer: Trainer, split: str, params, keys: np.ndarray) -> tuple[list[dict], dict]:
+    """Per-seed `evaluation.summarize` dicts of one split, and the raw result (host, real seeds)."""
+    mesh = trainer.mesh
+    result = mesh.unpad(trainer.evaluate[split](mesh.pad(params), mesh.pad(keys)))
+    summaries = [evaluation.summarize(jax.tree.map(lambda x, i=i: x[i], result)) for i in range(mesh.num_seeds)]
+    return [{k: v for k, v in s.items() if k not in EXCLUDED_METRICS} for s in summaries], result
+
+
+def run(config: ExperimentConfig, make_train: Callable = ppo.make_train) -> dict:
+    """Train, validate, checkpoint, test and write every output; returns the summary (also summary.json).
+
+    `make_train` (tart_jax.ppo's by default) builds (init, update_chunk) from (train config, env, env params).
+    """
+    began = time.perf_counter()
+    config = resolve(config)
+    run_dir = Path(config.out_dir) / config.name
+    check_run_dir(config, run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    reporting.write_json(dataclasses.asdict(config), run_dir / "config.json")
+    chunk_steps, num_chunks = chunking(config)
+    platform = jax.devices()[0].platform
+    print(
+        f"{config.name}: {config.algo} on {config.difficulty}, {config.seeds} seeds on {config.num_devices} "
+        f"{platform} device(s), {num_chunks} chunks of {chunk_steps:,} env steps per seed"
+    )
+
+    trainer = build_trainer(config, make_train)
+    mesh = trainer.mesh
+    checkpointer = checkpointing.Checkpointer(run_dir / "checkpoints")
+    test_keys = seed_keys(config, 2)
+    if config.resume and checkpointer.latest_step() is not None:
+        progress, host_state = Progress.restore(checkpointer, trainer.template)
+        state = mesh.pad(host_state)
+        done = f"{progress.chunk} of {num_chunks} chunks done"
+        print(f"resumed from checkpoint {progress.chunk} in {checkpointer.directory} ({done})")
+    else:
+        if config.resume:
+            print(f"no checkpoint in {checkpointer.directory}: starting a new run")
+        state = trainer.init(mesh.pad(seed_keys(config, None)))
+        progress = Progress.start(mesh.unpad(state).params)
+
+    try:
+        train_chunks(config, trainer, checkpointer, progress, state, began)
+    finally:
+        checkpointer.close()
+    summaries, result = evaluate_seeds(trainer, "test", progress.best_params, test_keys)
+    return write_final_outputs(run_dir, config, progress, summaries, result, trainer.test_walls, began)
+
+
+def train_chunks(
+    config: ExperimentConfig, trainer: Trainer, checkpointer: checkpointing.Checkpointer, progress: Progress,
+    state: ppo.RunnerState, began: float,
+) -> None:  # fmt: skip
+    """The host loop: chunks until the total, a progress line each, validation + checkpoint + training outputs
+    every eval_every chunks and at the end. Updates `progress` in place; state has the padded seed axis."""
+    mesh, train, run_dir = trainer.mesh, config.train, Path(config.out_dir) / config.name
+    chunk_steps, num_chunks = chunking(config)
+    val_keys = seed_keys(config, 1)
+    session_chunks = 0
+    while progress.chunk < num_chunks:
+        chunk_began = time.perf_counter()
+        state, metrics = trainer.update_chunk(state)
+        metrics = mesh.unpad(metrics)
+        check_finite(metrics, progress.chunk * train.updates_per_chunk)
+        progress.add_chunk(metrics)
+        session_chunks += 1
+        seconds = time.perf_counter() - chunk_began
+        line = progress_line(progress, metrics, num_chunks, chunk_steps, seconds, time.perf_counter() - began)
+        print(line + (" (compiling)" if session_chunks == 1 else ""))
+        if progress.chunk % config.eval_every == 0 or progress.chunk == num_chunks:
+            host_state = mesh.unpad(state)
+            summaries, _ = evaluate_seeds(trainer, "val", host_state.params, val_keys)
+            better = progress.add_validation(summaries, host_state.params)
+            progress.save(checkpointer, host_state)
+            write_training_outputs(run_dir, config, progress)
+            marks = " ".join(f"{s['success']:.2f}{'*' if b else ''}" for s, b in zip(summaries, better, strict=True))
+            print(f"  val success per seed {marks} (* new best), checkpoint {progress.chunk}")
+
+
+def progress_line(
+    progress: Progress, metrics: dict, num_chunks: int, chunk_steps: int, seconds: float, elapsed: float
+) -> str:
+    """One chunk's line: env steps per seed, training success (mean and min over seeds), losses, throughput."""
+    success = metrics["success_rate"].mean(axis=1)  # (S,) this chunk's mean over its updates
+    losses = " ".join(
+        f"{name.removeprefix('loss_')} {metrics[name].mean():.3f}"
+        for name in ("loss_total", "loss_nce", "loss_vq")
+        if name in metrics
+    )
+    rate = chunk_steps * success.shape[0] / seconds
+    return (
+        f"chunk {progress.chunk}/{num_chunks}  steps {progress.chunk * chunk_steps:,}  success mean "
+        f"{success.mean():.3f} min {success.min():.3f}  loss {losses}  {elapsed:.0f} s  {rate:,.0f} steps/s"
+    )
+
+
+def write_training_outputs(run_dir: Path, config: ExperimentConfig, progress: Progress) -> None:
+    """curves.npz/csv, eval.npz/csv and learning_curve.png from the progress so far."""
+    batch_size = config.train.batch_size
+    updates = np.arange(1, next(iter(progress.curves.values())).shape[1] + 1)
+    index = {"update": updates, "env_steps": updates * batch_size}
+    reporting.write_npz(index | progress.curves, run_dir / "curves.npz")
+    reporting.write_per_seed_table(index, progress.curves, run_dir / "curves.csv")
+    eval_updates = progress.eval_chunk * config.train.updates_per_chunk
+    eval_index = {"chunk": progress.eval_chunk, "update": eval_updates, "env_steps": eval_updates * batch_size}
+    reporting.write_npz(eval_index | progress.evals, run_dir / "eval.npz")
+    reporting.write_per_seed_table(eval_index, progress.evals, run_dir / "eval.csv")
+    reporting.plot_learning_curve(
+        index["env_steps"],
+        progress.curves["success_rate"],
+        eval_index["env_steps"],
+        progress.evals["success"],
+        run_dir / "learning_curve.png",
+        title=f"{config.name}: {config.algo} on {config.difficulty}, {config.seeds} seeds",
+    )
+
+
+def write_final_outputs(
+    run_dir: Path,
+    config: ExperimentConfig,
+    progress: Progress,
+    summaries: list[dict],
+    result: dict,
+    walls: np.ndarray,
+    began: float,
+) -> dict:
+    """final_metrics.npz/csv, heatmap.png and summary.json; prints the table. Returns the summary."""
+    names = [n for n in LEADING_METRICS if n in summaries[0]] + [n for n in summaries[0] if n not in LEADING_METRICS]
+    final = {name: np.array([summary[name] for summary in summaries]) for name in names}
+    reporting.write_npz({"seed": np.arange(config.seeds) + config.seed} | final, run_dir / "final_metrics.npz")
+    rows = [[config.seed + i, *(final[name][i].item() for name in names)] for i in range(config.seeds)]
+    reporting.write_csv(["seed", *names], rows, run_dir / "final_metrics.csv")
+    layout = 0
+    render.render_heatmap(
+        walls[layout],
+        result["visits"].sum(axis=0)[layout],
+        run_dir / "heatmap.png",
+        title=f"{config.name}: visits on test layout {layout} ({config.seeds} seeds x {config.eval_episodes} episodes, "
+        "best checkpoints)",
+    )
+    statistics = reporting.across_seeds(final, random_seed=config.seed)
+    seconds = time.perf_counter() - began
+    summary = {
+        "name": config.name,
+        "algo": config.algo,
+        "difficulty": config.difficulty,
+        "seeds": config.seeds,
+        "env_steps_per_seed": progress.chunk * config.train.batch_size * config.train.updates_per_chunk,
+        "chunks": progress.chunk,
+        "wall_seconds": seconds,
+        "best_chunk": progress.best_chunk.tolist(),
+        "best_val_success": progress.best_score[:, 0].tolist(),
+        "test": statistics,
+    }
+    reporting.write_json(summary, run_dir / "summary.json")
+    print(f"test layouts, best validation checkpoint per seed ({config.eval_episodes} episodes per seed):")
+    print(reporting.format_table(statistics))
+    print(f"wrote {run_dir}/ in {seconds:.1f} s")
+    return summary
+
+
+def parse_args(argv: list[str] | None = None) -> ExperimentConfig:
+    """--preset is read first and gives tyro the defaults that the other flags then override."""
+    argv = sys.argv[1:] if argv is None else list(argv)
+    parser = argparse.ArgumentParser(add_help=False)
+    parser.add_argument("--preset", choices=tuple(PRESETS), default="default")
+    known, _ = parser.parse_known_args(argv)
+    return tyro.cli(ExperimentConfig, default=preset_config(known.preset), args=argv, description=__doc__)
+
+
+def main(argv: list[str] | None = None) -> dict:
+    """The command line (argv: sys.argv[1:] by default); a bad config exits 2, a non-finite loss 1."""
+    config = parse_args(argv)
+    try:
+        return run(config)
+    except ConfigError as error:
+        print(f"experiments.maze: error: {error}", file=sys.stderr)
+        raise SystemExit(2) from None
+    except NonFiniteError as error:
+        print(f"experiments.maze: error: {error}", file=sys.stderr)
+        raise SystemExit(1) from None
+
+
+if __name__ == "__main__":
+    main()
