@@ -5,16 +5,18 @@ XLA_FLAGS (then it is left untouched entirely):
 - `--xla_cpu_enable_concurrency_optimized_scheduler=false`: on XLA:CPU, vmapped training graphs were seen
   to deadlock after compiling with the concurrency-optimized scheduler on, and ran faster with it off
   (see the trainer issue);
-- `--xla_force_host_platform_device_count=N`, N from the environment variable TART_CPU_DEVICES (default 2):
-  the CPU shows up as N devices, so `experiments.maze` spreads its seeds over them (2 host devices ran
-  2.6x the env steps/s of one on a 2-core machine). It only affects the CPU platform; on GPU/TPU the
-  accelerators are the devices and the flag is harmless.
+- `--xla_force_host_platform_device_count=N`, N from the environment variable TART_CPU_DEVICES (default 8):
+  the CPU shows up as N devices, so `experiments.maze` spreads its seeds over them, one seed per device up
+  to N. On a 2-core machine 2 host devices ran 2.6x the env steps/s of one, and 5 seeds on 5 devices ran a
+  chunk in 16.5 s against 30 s on 2 devices (XLA:CPU runs a vmapped batch of seeds slower than the same
+  seeds side by side). It only affects the CPU platform; on GPU/TPU the accelerators are the devices and
+  the flag is harmless.
 """
 
 import os
 from collections.abc import Mapping
 
-DEFAULT_CPU_DEVICES = 2
+DEFAULT_CPU_DEVICES = 8
 
 
 def default_xla_flags(environ: Mapping[str, str] = os.environ) -> str:

@@ -59,15 +59,15 @@ class ExperimentConfig:
     resume: bool = False  # continue the run directory's latest checkpoint (a new run if it has none)
     eval_every: int = 5  # chunks between validation evaluations (each one also saves a checkpoint)
     eval_episodes: int = 128  # episodes per seed of every validation and of the final test evaluation
-    num_devices: int | None = None  # devices the seeds are spread over (None: all local devices)
+    num_devices: int | None = None  # devices the seeds are spread over (None: min(local devices, seeds))
     seed: int = 0  # base seed
     train: TrainConfig = TrainConfig()  # trainer hyperparameters (the algo rule of the module docstring applies)
 
 
 # Preset -> ExperimentConfig fields and TrainConfig overrides (the rest: the dataclasses' defaults).
 PRESETS: dict[str, dict] = {
-    # 5 Easy seeds in 6 (idle) to 12 (busy) minutes on a 2-core laptop CPU (README: 30 to 60 s per chunk of
-    # 5 seeds, 50 to 80 s compiling); the seeds solve Easy's validation layouts after 3-4 chunks
+    # 5 Easy seeds in a few minutes on a 2-core laptop CPU (README); the seeds solve Easy's validation
+    # layouts after 3-4 chunks
     "default": {"total_steps": 10 * 20_480, "eval_every": 2, "eval_episodes": 128, "train": {}},
     # the paper's scale (Sec. IV-A: Learn-to-Follow's ResNet, ~5M parameters; 20M steps), for GPUs
     "paper": {
@@ -80,7 +80,7 @@ PRESETS: dict[str, dict] = {
             "channels": 64,
             "num_blocks": 8,
             "state_dim": 512,
-            "hidden": 512,
+            "hidden": 256,  # 5.1M params for H-PPO, 5.7M for TART (its projectors, codebook, decoder)
         },
     },
     # a smoke run of seconds (plus compiling), for tests
@@ -157,7 +157,9 @@ def resolve(config: ExperimentConfig) -> ExperimentConfig:
     name = config.name or f"{config.difficulty}-{config.algo}"
     if name in ("", ".", "..") or Path(name).name != name:
         raise ConfigError(f"name must be a plain directory name, got {name!r}")
-    num_devices = seeds.available_devices() if config.num_devices is None else config.num_devices
+    # one seed per device where there are enough (see experiments/__init__.py for why)
+    default_devices = min(seeds.available_devices(), config.seeds)
+    num_devices = default_devices if config.num_devices is None else config.num_devices
     if not 1 <= num_devices <= seeds.available_devices():
         raise ConfigError(f"num_devices must be in [1, {seeds.available_devices()}] (local devices), got {num_devices}")
     train = resolve_train(config.algo, config.train, config.preset)
