@@ -94,14 +94,20 @@ class ContinuousActionEncoder(nn.Module):
 
 
 class ContextProjector(nn.Module):
-    """H: [z_{t-K+1:t}, u_{t,d}] -> h_t (Eq. 5). Input z float32[..., K, Z], u_d float32[..., U]."""
+    """H: [z_{t-K+1:t}, u_{t,d}] -> h_t (Eq. 5). Input z float32[..., K, Z], u_d float32[..., U].
+
+    Each z is first compressed to `step_dim` by one Dense shared across the K steps (our choice: the MLP on the
+    raw K * Z concatenation cost about half of phi's FLOPs at Z = 128, K = 4).
+    """
 
     code_dim: int = 32
     hidden: int = 128
+    step_dim: int = 32
 
     @nn.compact
     def __call__(self, z_history: jax.Array, u_discrete: jax.Array) -> jax.Array:
-        flat = z_history.reshape((*z_history.shape[:-2], -1))
+        steps = nn.relu(nn.Dense(self.step_dim)(z_history))  # (..., K, step_dim)
+        flat = steps.reshape((*steps.shape[:-2], -1))
         return MLP((self.hidden, self.code_dim))(jnp.concatenate([flat, u_discrete], axis=-1))
 
 

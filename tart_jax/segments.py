@@ -167,10 +167,27 @@ def segment_positive_mask(
             |t_i - t_j| <= adjacent, and both are valid. The diagonal is True exactly for valid i.
     """
     num = num_steps * num_envs
+    flat = jnp.arange(num)
+    return positive_mask_from_ids(flat // num_envs, flat % num_envs, episode_id, valid, adjacent)
+
+
+def positive_mask_from_ids(
+    step: jax.Array, env: jax.Array, episode_id: jax.Array, valid: jax.Array, adjacent: int = 1
+) -> jax.Array:
+    """`segment_positive_mask` for segments in any order, given each one's step, env, episode id and validity.
+
+    Args:
+        step, env, episode_id: (N,) int; valid: (N,) bool.
+        adjacent: static, how many steps apart a positive may be.
+
+    Returns:
+        (N, N) bool, [i, j] True iff same env and episode, |step_i - step_j| <= adjacent, both valid. Building it
+        from permuted ids equals permuting the rows and columns of the mask (`shuffle_negatives`) without the
+        (N, N) gather.
+    """
+    num = step.shape[0]
     episode_id = jnp.reshape(episode_id, (num,))
     valid = jnp.reshape(valid, (num,)).astype(bool)
-    flat = jnp.arange(num)
-    step, env = flat // num_envs, flat % num_envs  # (N,), (N,)
     same_env = env[:, None] == env[None, :]
     same_episode = episode_id[:, None] == episode_id[None, :]
     close = jnp.abs(step[:, None] - step[None, :]) <= adjacent

@@ -248,13 +248,18 @@ def grouped_info_nce(
     num_groups = num_envs // group
     split = lambda x: jnp.moveaxis(x.reshape((num_steps, num_groups, group, *x.shape[2:])), 1, 0)  # noqa: E731
 
+    flat_index = jnp.arange(num_steps * group)
+    step, env = flat_index // group, flat_index % group  # flatten_time_env order
+
     def block(h, p, valid, episode_id, key):
-        positives = segments.segment_positive_mask(num_steps, group, episode_id, valid, config.positive_window)
+        # the temporal shuffle: one permutation of the block's segments, with the positive mask built from the
+        # permuted ids (equal to permuting the mask's rows and columns, segments.shuffle_negatives, minus an
+        # (N, N) gather); the full-block InfoNCE below is invariant to it (tests/test_segments.py)
+        order = jax.random.permutation(key, num_steps * group)
         flat = segments.flatten_time_env
-        shuffled = segments.shuffle_negatives(key, flat(p), jnp.ravel(valid), positives, flat(h))
-        loss, aux = losses.info_nce(
-            shuffled.anchors, shuffled.candidates, w, config.temperature, shuffled.positive_mask, shuffled.valid
-        )
+        valid, episode_id = jnp.ravel(valid)[order], jnp.ravel(episode_id)[order]
+        positives = segments.positive_mask_from_ids(step[order], env[order], episode_id, valid, config.positive_window)
+        loss, aux = losses.info_nce(flat(h)[order], flat(p)[order], w, config.temperature, positives, valid)
         return loss, aux["nce_accuracy"], aux["num_valid"].astype(jnp.float32)
 
     keys = jax.random.split(key, num_groups)
