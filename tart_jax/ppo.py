@@ -219,20 +219,6 @@ def make_parts(config: TrainConfig, env, env_params) -> TrainerParts:
         metrics["grad_norm"] = optax.tree.norm(grads)
         return (optax.apply_updates(params, updates), opt_state, rl_weight), (metrics, restart)
 
-    def epoch(carry, key):
-        order_key, nce_key = jax.random.split(key)
-        data, params, opt_state, rl_weight = carry
-        order = jax.random.permutation(order_key, config.num_envs).reshape((config.num_minibatches, -1))
-        # every array has the env axis at 1: gather columns -> (num_minibatches, T', Bm, ...)
-        minibatches = jax.tree.map(lambda x: jnp.moveaxis(x[:, order], 1, 0), data)
-        keys = jax.random.split(nce_key, config.num_minibatches)
-        (params, opt_state, _), (metrics, restart) = jax.lax.scan(
-            minibatch_step, (params, opt_state, rl_weight), (minibatches, keys)
-        )
-        if config.use_vq and config.codebook_restart:
-            params = tart.restart_dead_codes(params, restart["usage"].sum(0), restart["candidates"][-1])
-        return (data, params, opt_state, rl_weight), metrics
-
     def prepare_data(runner: RunnerState, trajectory: Transition) -> dict:
         """GAE per value head and the arrays the loss reads, env axis at 1 (T or K - 1 + T first)."""
         gae = lambda value, next_value: losses.gae(  # noqa: E731
@@ -254,8 +240,24 @@ def make_parts(config: TrainConfig, env, env_params) -> TrainerParts:
         """num_epochs x num_minibatches fused steps -> (params, opt_state, mean metrics, next key)."""
         rl_weight = (runner.update >= config.warmup_updates).astype(jnp.float32)
         key, epoch_key = jax.random.split(runner.key)
-        (_, params, opt_state, _), metrics = jax.lax.scan(
-            epoch, (data, runner.params, runner.opt_state, rl_weight), jax.random.split(epoch_key, config.num_epochs)
+
+        def epoch(carry, key):
+            # `data` is a loop invariant of the epoch scan (closed over, not carried), so it is never copied
+            order_key, nce_key = jax.random.split(key)
+            params, opt_state = carry
+            order = jax.random.permutation(order_key, config.num_envs).reshape((config.num_minibatches, -1))
+            # every array has the env axis at 1: gather columns -> (num_minibatches, T', Bm, ...)
+            minibatches = jax.tree.map(lambda x: jnp.moveaxis(x[:, order], 1, 0), data)
+            keys = jax.random.split(nce_key, config.num_minibatches)
+            (params, opt_state, _), (metrics, restart) = jax.lax.scan(
+                minibatch_step, (params, opt_state, rl_weight), (minibatches, keys)
+            )
+            if config.use_vq and config.codebook_restart:
+                params = tart.restart_dead_codes(params, restart["usage"].sum(0), restart["candidates"][-1])
+            return (params, opt_state), metrics
+
+        (params, opt_state), metrics = jax.lax.scan(
+            epoch, (runner.params, runner.opt_state), jax.random.split(epoch_key, config.num_epochs)
         )
         metrics = jax.tree.map(jnp.mean, metrics)
         metrics["warmup"] = 1.0 - rl_weight
