@@ -89,8 +89,8 @@ def make_loss_fn(config: TrainConfig, agent: tart.Agent, terms: tuple[str, ...] 
 
     `terms` (static) picks the parts computed: the trainer uses all three in ONE step; the benchmark builds
     three single-term steps from the same function to compare. batch holds "transition" (T, Bm, ...),
-    "advantages_d/c", "returns_d/c" (T, Bm), "done_ext" (K - 1 + T, Bm) and, with a representation,
-    "obs_ext" (K - 1 + T, Bm, ...). rl_weight () scales L_RL (0 in the warm-up stage).
+    "advantages_d/c", "returns_d/c" (T, Bm) and, with a representation, "obs_ext" (K - 1 + T, Bm, ...) and
+    "done_ext" (K - 1 + T, Bm). rl_weight () scales L_RL (0 in the warm-up stage).
     """
     k = config.history_len
 
@@ -169,7 +169,7 @@ def make_parts(config: TrainConfig, env, env_params) -> TrainerParts:
     """All pieces of the trainer for `config` on `env` (validated before anything is built)."""
     config.validate()
     k = config.history_len
-    agent = tart.Agent(env.num_actions, CONTINUOUS_DIM, config)
+    agent = make_agent(config, env)
     optimizer = optax.chain(optax.clip_by_global_norm(config.max_grad_norm), optax.adam(config.learning_rate))
     reset = jax.vmap(env.reset, (0, None))
     step = jax.vmap(env.step, (0, 0, 0, None))
@@ -230,9 +230,9 @@ def make_parts(config: TrainConfig, env, env_params) -> TrainerParts:
         data = {
             "transition": trajectory, "advantages_d": advantages_d, "advantages_c": advantages_c,
             "returns_d": returns_d, "returns_c": returns_c,
-            "done_ext": jnp.concatenate([runner.done_history, trajectory.done]),
         }  # fmt: skip
-        if config.use_representation:
+        if config.use_representation:  # only the representation loss reads the K - 1 steps before the rollout
+            data["done_ext"] = jnp.concatenate([runner.done_history, trajectory.done])
             data["obs_ext"] = jax.tree.map(lambda p, x: jnp.concatenate([p, x]), runner.obs_history, trajectory.obs)
         return data
 
@@ -265,13 +265,12 @@ def make_parts(config: TrainConfig, env, env_params) -> TrainerParts:
 
     def finish_update(runner: RunnerState, trajectory: Transition, params, opt_state, key) -> RunnerState:
         """Carry the last K - 1 observations into the next rollout and count the update."""
-        obs_ext = jax.tree.map(lambda p, x: jnp.concatenate([p, x]), runner.obs_history, trajectory.obs)
-        done_ext = jnp.concatenate([runner.done_history, trajectory.done])
+        tail = config.rollout_steps - (k - 1)  # validate() ensures K <= T, so the tail lies inside the rollout
         return runner.replace(
             params=params,
             opt_state=opt_state,
-            obs_history=jax.tree.map(lambda x: x[config.rollout_steps :], obs_ext),
-            done_history=done_ext[config.rollout_steps :],
+            obs_history=jax.tree.map(lambda x: x[tail:], trajectory.obs),
+            done_history=trajectory.done[tail:],
             key=key,
             update=runner.update + 1,
         )

@@ -139,8 +139,8 @@ def act(
         deterministic: argmax a_d and tanh(mean) a_c (evaluation) instead of sampling.
 
     Returns:
-        dict with "z" (B, Z), "z_window" (B, K, Z), "option" (B,) int32, "pre_tanh" (B, D), "code" (B, code_dim),
-        "code_index" (B,), "log_prob_d", "log_prob_c", "value_d", "value_c" (B,).
+        dict with "z_window" (B, K, Z) (the current z last), "option" (B,) int32, "pre_tanh" (B, D),
+        "code" (B, code_dim), "code_index" (B,), "log_prob_d", "log_prob_c", "value_d", "value_c" (B,).
     """
     z = agent.apply(params, obs, method=Agent.encode)
     z_past = jnp.where(episode_start[:, None, None], z[:, None], z_past)
@@ -155,7 +155,7 @@ def act(
     pre_tanh = continuous.mean if deterministic else continuous.sample_pre_tanh(key_c)
     value_d, value_c = agent.apply(params, z, option, code, method=Agent.values)
     return {
-        "z": z, "z_window": z_window, "option": option, "pre_tanh": pre_tanh, "code": code,
+        "z_window": z_window, "option": option, "pre_tanh": pre_tanh, "code": code,
         "code_index": code_index, "log_prob_d": discrete.log_prob(option),
         "log_prob_c": continuous.log_prob_pre_tanh(pre_tanh), "value_d": value_d, "value_c": value_c,
     }  # fmt: skip
