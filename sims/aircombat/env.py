@@ -1,0 +1,303 @@
+"""`AirCombatEnv`: a 1v1 F-16 engagement in JSBSim with missiles, a gun and countermeasures (paper Sec. IV-B).
+
+One agent step (10 Hz) = both sides' options executed from the pre-step state (launch, gun, countermeasure),
+then 6 FDM substeps at 60 Hz per aircraft, then missiles stepped at 60 Hz, then terminations. Missiles see
+their target's position interpolated linearly between the agent steps' FDM reads: over 0.1 s a 9 g turn
+leaves that line by ~0.1 m, against a 300 m kill radius, and it saves 10 property reads per substep.
+
+Action (a_d, a_c): a_d in {0 NoOp, 1 Missile, 2 Gun, 3 Defense}; a_c in [0, 1]^4 mapped to the F-16's FCS
+commands as aileron = 2a-1, elevator = 2a-1, rudder = 2a-1 (0.5 = neutral stick) and throttle = a
+(0.5 = military power, 1 = full afterburner). The FCS clips the elevator to [-1, 0.44] (a1 > 0.72 pushes
+the same -3.4 g). An invalid a_d (see `info["action_mask"]`) is executed as NoOp and costs nothing.
+"""
+
+from __future__ import annotations
+
+import math
+
+import gymnasium as gym
+import numpy as np
+
+from sims.aircombat import observation as obs_mod
+from sims.aircombat import rewards, weapons
+from sims.aircombat.aircraft import Aircraft, AircraftState
+from sims.aircombat.geometry import relative
+from sims.aircombat.missile import DEFEATED, HIT, Missile
+from sims.aircombat.opponents import PilotView, ScriptedPilot
+from sims.aircombat.scenarios import ScenarioConfig, get_scenario
+
+OWNSHIP, OPPONENT = "ownship", "opponent"
+
+
+def controls_from_action(a_c: np.ndarray) -> np.ndarray:
+    """(4,) a_c in [0, 1] -> (4,) FCS commands (aileron, elevator, rudder in [-1, 1]; throttle in [0, 1])."""
+    a = np.clip(a_c, 0.0, 1.0)
+    return np.array([2 * a[0] - 1, 2 * a[1] - 1, 2 * a[2] - 1, a[3]])
+
+
+class _Side:
+    """One aircraft's episode state: its FDM, last state, arsenal and fate."""
+
+    def __init__(self, name: str, aircraft: Aircraft):
+        self.name, self.aircraft = name, aircraft
+        self.state: AircraftState | None = None
+        self.arsenal: weapons.Arsenal | None = None
+        self.alive, self.lost_to = True, ""
+
+    def describe(self) -> dict:
+        s, a = self.state, self.arsenal
+        return {
+            "altitude_m": s.altitude_m, "roll_rad": s.roll_rad, "pitch_rad": s.pitch_rad,
+            "heading_rad": s.heading_rad, "airspeed_mps": s.true_airspeed_mps, "position_m": s.position_m,
+            "velocity_mps": s.velocity_mps, "missiles_left": a.missiles_left,
+            "countermeasures_left": a.countermeasures_left, "health": a.health, "locked": a.locked,
+            "alive": self.alive,
+        }  # fmt: skip
+
+
+class AirCombatEnv(gym.Env):
+    """Gymnasium env of one air-combat scenario ("easy", "medium", "hard" or a `ScenarioConfig`).
+
+    Observation: flat float32 `Box` of `observation.OBS_DIM` normalized features (`observation.OBSERVATION`).
+    Action: `Tuple(Discrete(4), Box(0, 1, (4,)))`. `info` of every step: `action_mask` (bool (4,), for the
+    next action), `ownship`, `opponent` (named SI quantities), `missiles`, `time_s`, `events`; at the end
+    also `episode` (metrics; see `_episode_metrics`).
+    """
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, scenario: str | ScenarioConfig = "easy", render_mode: str | None = None):
+        self.scenario = get_scenario(scenario)
+        if render_mode is not None:
+            raise ValueError(f"AirCombatEnv has no render mode {render_mode!r}; use sims.aircombat.replay")
+        self.render_mode = None
+        self.observation_space = gym.spaces.Box(-obs_mod.CLIP, obs_mod.CLIP, (obs_mod.OBS_DIM,), np.float32)
+        self.action_space = gym.spaces.Tuple(
+            (gym.spaces.Discrete(weapons.NUM_OPTIONS), gym.spaces.Box(0.0, 1.0, (4,), np.float32))
+        )
+        cfg = self.scenario
+        self._own = _Side(OWNSHIP, Aircraft(cfg.sim_hz, trim=cfg.trim))
+        self._opp = _Side(OPPONENT, Aircraft(cfg.sim_hz, trim=cfg.trim))
+        self._pilot = ScriptedPilot(cfg.opponent)
+        self._dt = 1.0 / cfg.sim_hz
+        self._agent_dt = 1.0 / cfg.agent_hz
+        self._needs_reset = True
+
+    # ----------------------------------------------------------------------------------------------------------
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        cfg = self.scenario
+        own_init, opp_init = cfg.geometry.sample(self.np_random)
+        for side, init, weapon_cfg in ((self._own, own_init, cfg.ownship_weapons),
+                                       (self._opp, opp_init, cfg.opponent_weapons)):  # fmt: skip
+            if seed is not None:  # a fresh FDM: bitwise-repeatable seeded episodes (see Aircraft.rebuild)
+                side.aircraft.rebuild()
+            side.state = side.aircraft.reset(init)
+            side.arsenal = weapons.Arsenal.full(weapon_cfg)
+            side.alive, side.lost_to = True, ""
+        self._pilot.reset(self.np_random)
+        self._missiles: list[Missile] = []
+        self._steps, self._return, self._end_cause, self._killed_by = 0, 0.0, "", ""
+        self._needs_reset = False
+        self._refresh_geometry(update_locks=False)
+        return self._observe(), self._info([])
+
+    def step(self, action):
+        if self._needs_reset:
+            raise RuntimeError("AirCombatEnv.step called before reset() or after the episode ended")
+        option, a_c = self._parse(action)
+        cfg, own, opp = self.scenario, self._own, self._opp
+        events: list[str] = []
+        time_s = self._steps * self._agent_dt
+
+        own_outcome = self._execute(own, opp, option, self._own_mask, self._own_threat, time_s, events)
+        opp_option, opp_controls = self._pilot.act(
+            PilotView(
+                opp.state, own.state, self._opp_rel, self._opp_mask, self._incoming(OPPONENT), time_s, cfg.floor_m
+            )
+        )
+        self._execute(opp, own, opp_option, self._opp_mask, self._opp_threat, time_s, events)
+
+        previous = (own.state, opp.state)
+        own.state = own.aircraft.step(controls_from_action(a_c), cfg.substeps)
+        opp.state = opp.aircraft.step(opp_controls, cfg.substeps)
+        self._fly_missiles(previous, events)
+        self._check_crashes(events)
+        self._steps += 1
+        self._refresh_geometry(update_locks=True)
+
+        terminated = not own.alive or not opp.alive
+        truncated = not terminated and self._steps >= cfg.max_steps
+        if terminated:
+            self._end_cause = self._end_cause or self._cause()
+        elif truncated:
+            self._end_cause = "timeout"
+        reward = rewards.step_reward(
+            self._own_rel, cfg.reward, cfg.max_steps,
+            killed=not opp.alive and own.alive, shot_down=own.lost_to in ("missile", "gun"),
+            crashed=own.lost_to in ("floor", "overload", "nonfinite", "collision"),
+            fired_missile=own_outcome.launched is not None, fired_countermeasure=own_outcome.defeated is not None,
+        )  # fmt: skip
+        self._return += reward
+        info = self._info(events)
+        if terminated or truncated:
+            self._needs_reset = True
+            info["episode"] = self._episode_metrics()
+        return self._observe(), reward, terminated, truncated, info
+
+    # ----------------------------------------------------------------------------------------------------------
+    def _parse(self, action) -> tuple[int, np.ndarray]:
+        try:
+            option, a_c = action
+        except (TypeError, ValueError) as error:
+            raise ValueError(f"AirCombatEnv action must be a pair (a_d, a_c), got {action!r}") from error
+        a_c = np.asarray(a_c, dtype=np.float64)
+        if a_c.shape != (4,):
+            raise ValueError(f"AirCombatEnv a_c must have shape (4,), got {a_c.shape}")
+        if not np.all(np.isfinite(a_c)):
+            raise ValueError(f"AirCombatEnv a_c must be finite, got {a_c}")
+        option = int(option)
+        if not 0 <= option < weapons.NUM_OPTIONS:
+            raise ValueError(f"AirCombatEnv a_d must be in [0, {weapons.NUM_OPTIONS}), got {option}")
+        return option, a_c
+
+    def _execute(self, side: _Side, other: _Side, option, mask, threat, time_s, events) -> weapons.OptionOutcome:
+        outcome = weapons.execute_option(option, mask, side.arsenal, other.arsenal, side.name, side.state.position_m,
+                                         side.state.velocity_mps, threat, time_s, len(self._missiles))  # fmt: skip
+        if outcome.launched is not None:
+            self._missiles.append(outcome.launched)
+            events.append(f"{side.name} fired missile {outcome.launched.id}")
+        if outcome.defeated is not None:
+            events.append(f"{side.name} defeated missile {outcome.defeated.id} with a countermeasure")
+        if outcome.gun_kill:
+            other.alive, other.lost_to = False, "gun"
+            events.append(f"{side.name} shot down {other.name} with the gun")
+        return outcome
+
+    def _fly_missiles(self, previous: tuple[AircraftState, AircraftState], events: list[str]) -> None:
+        sides = {OWNSHIP: (self._own, previous[0]), OPPONENT: (self._opp, previous[1])}
+        substeps = self.scenario.substeps
+        for missile in self._missiles:
+            if not missile.active:
+                continue
+            launcher = sides[missile.launcher][0]
+            target, start = sides[OPPONENT if missile.launcher == OWNSHIP else OWNSHIP]
+            # TART's rule: effective only while the launcher keeps the lock geometry (checked at agent steps)
+            rel = self._own_rel if missile.launcher == OWNSHIP else self._opp_rel
+            lock = launcher.alive and weapons.lock_geometry(rel, launcher.arsenal.config)
+            for k in range(1, substeps + 1):
+                frac = k / substeps
+                position = start.position_m + frac * (target.state.position_m - start.position_m)
+                velocity = start.velocity_mps + frac * (target.state.velocity_mps - start.velocity_mps)
+                if missile.step(self._dt, position, velocity, lock_held=lock and target.alive) != "flying":
+                    break
+            if missile.result == HIT and target.alive:
+                target.alive, target.lost_to = False, "missile"
+                launcher.arsenal.missiles_hit += 1
+                events.append(f"missile {missile.id} of {missile.launcher} shot down {target.name}")
+            elif not missile.active:
+                events.append(f"missile {missile.id} of {missile.launcher} {missile.result}")
+
+    def _check_crashes(self, events: list[str]) -> None:
+        cfg = self.scenario
+        for side in (self._own, self._opp):
+            if not side.alive:
+                continue
+            s = side.state
+            cause = ""
+            if not s.is_finite():
+                cause = "nonfinite"
+            elif s.altitude_m < cfg.floor_m:
+                cause = "floor"
+            elif s.time_s > cfg.overload_grace_s and max(abs(s.load_g[0]), abs(s.load_g[1]),
+                                                         abs(s.load_g[2] + 1.0)) > cfg.max_load_g:  # fmt: skip
+                cause = "overload"
+            if cause:
+                side.alive, side.lost_to = False, cause
+                events.append(f"{side.name} crashed ({cause})")
+        if self._own.alive and self._opp.alive:
+            gap = np.linalg.norm(self._own.state.position_m - self._opp.state.position_m)
+            if gap < cfg.collision_m:
+                for side in (self._own, self._opp):
+                    side.alive, side.lost_to = False, "collision"
+                events.append("mid-air collision")
+
+    def _cause(self) -> str:
+        own, opp = self._own, self._opp
+        if not own.alive and not opp.alive:
+            return "collision" if own.lost_to == "collision" else "mutual_loss"
+        if not own.alive:
+            return {"missile": "shot_down_missile", "gun": "shot_down_gun"}.get(own.lost_to, f"crashed_{own.lost_to}")
+        self._killed_by = opp.lost_to
+        return {"missile": "opponent_shot_down_missile", "gun": "opponent_shot_down_gun"}.get(
+            opp.lost_to, "opponent_crashed"
+        )
+
+    def _refresh_geometry(self, update_locks: bool) -> None:
+        own, opp = self._own.state, self._opp.state
+        self._own_rel = relative(own.position_m, own.velocity_mps, own.nose, opp.position_m, opp.velocity_mps)
+        self._opp_rel = relative(opp.position_m, opp.velocity_mps, opp.nose, own.position_m, own.velocity_mps)
+        if update_locks:
+            weapons.update_lock(self._own.arsenal, self._own_rel, self._agent_dt)
+            weapons.update_lock(self._opp.arsenal, self._opp_rel, self._agent_dt)
+        radius = self.scenario.ownship_weapons.countermeasure_radius_m
+        self._own_threat = weapons.threatening_missile(self._missiles, OWNSHIP, own.position_m, radius)
+        radius = self.scenario.opponent_weapons.countermeasure_radius_m
+        self._opp_threat = weapons.threatening_missile(self._missiles, OPPONENT, opp.position_m, radius)
+        time_s = self._steps * self._agent_dt
+        alive = self._own.alive and self._opp.alive
+        self._own_mask = weapons.action_mask(self._own.arsenal, self._own_rel, self._own_threat, time_s) & alive
+        self._opp_mask = weapons.action_mask(self._opp.arsenal, self._opp_rel, self._opp_threat, time_s) & alive
+        self._own_mask[0] = self._opp_mask[0] = True
+
+    def _incoming(self, defender: str) -> Missile | None:
+        position = (self._own if defender == OWNSHIP else self._opp).state.position_m
+        return weapons.threatening_missile(self._missiles, defender, position, math.inf)
+
+    def _observe(self) -> np.ndarray:
+        own, opp = self._own, self._opp
+        in_flight = sum(m.active and m.launcher == OWNSHIP for m in self._missiles)
+        return obs_mod.observe(own.state, opp.state, self._own_rel, own.arsenal, opp.arsenal, self._incoming(OWNSHIP),
+                               in_flight, self._steps / self.scenario.max_steps)  # fmt: skip
+
+    def _info(self, events: list[str]) -> dict:
+        return {
+            "action_mask": self._own_mask.copy(),
+            "ownship": self._own.describe(),
+            "opponent": self._opp.describe(),
+            "missiles": [
+                {
+                    "id": m.id,
+                    "launcher": m.launcher,
+                    "position_m": m.position_m,
+                    "velocity_mps": m.velocity_mps,
+                    "active": m.active,
+                    "result": m.result,
+                }
+                for m in self._missiles
+            ],  # fmt: skip
+            "time_s": self._steps * self._agent_dt,
+            "events": events,
+        }
+
+    def _episode_metrics(self) -> dict:
+        """Metrics at the episode's end (paper Sec. IV-B.4): success, TTE (steps; max_steps on failure), SPE, ..."""
+        own, opp = self._own.arsenal, self._opp.arsenal
+        success = self._own.alive and not self._opp.alive
+        return {
+            "success": bool(success),
+            "tte": int(self._steps if success else self.scenario.max_steps),
+            "spe": weapons.shots_per_elimination(own, success, self._killed_by),
+            "missiles_fired": own.missiles_fired,
+            "missiles_hit": own.missiles_hit,
+            "countermeasures_used": own.countermeasures_used,
+            "countermeasures_effective": own.countermeasures_effective,
+            "gun_kills": own.gun_kills,
+            "opponent_missiles_fired": opp.missiles_fired,
+            "opponent_missiles_hit": opp.missiles_hit,
+            "opponent_countermeasures_used": opp.countermeasures_used,
+            "missiles_defeated": sum(m.result == DEFEATED and m.launcher == OWNSHIP for m in self._missiles),
+            "end_cause": self._end_cause,
+            "length": int(self._steps),
+            "return": float(self._return),
+        }

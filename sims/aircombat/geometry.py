@@ -1,0 +1,109 @@
+"""Frames and engagement geometry of the air-combat sim, in SI units and numpy.
+
+The local frame is flat-earth north/east/up (NEU) metres around a fixed origin. Over the 100 km of an
+engagement the flat-earth error is well under a metre of the 300 m missile kill radius, so we skip
+pymap3d (LAG converts with `pymap3d.geodetic2ned`; see shared notes, aircombat.md Sec. 5.2).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+EARTH_RADIUS_M = 6_371_000.0  # mean Earth radius; JSBSim's own WGS-84 geodesy handles the flight itself
+FT = 0.3048  # metres per foot
+G = 9.81  # m/s^2, LAG's missile constant (aircombat.md Sec. 6)
+
+
+@dataclass(frozen=True)
+class Origin:
+    """The geodetic point at which the local NEU frame has north = east = 0 (LAG's battle-field centre)."""
+
+    lat_deg: float = 60.0
+    lon_deg: float = 120.0
+
+
+def neu_to_geodetic(position_m: np.ndarray, origin: Origin = Origin()) -> tuple[float, float, float]:
+    """(north, east, up) metres -> (latitude deg, longitude deg, altitude m MSL), flat earth."""
+    north, east, up = (float(v) for v in position_m)
+    lat = origin.lat_deg + np.degrees(north / EARTH_RADIUS_M)
+    lon = origin.lon_deg + np.degrees(east / (EARTH_RADIUS_M * np.cos(np.radians(origin.lat_deg))))
+    return float(lat), float(lon), up
+
+
+def geodetic_to_neu(lat_deg: float, lon_deg: float, alt_m: float, origin: Origin = Origin()) -> np.ndarray:
+    """Inverse of `neu_to_geodetic`: (3,) north/east/up metres."""
+    north = np.radians(lat_deg - origin.lat_deg) * EARTH_RADIUS_M
+    east = np.radians(lon_deg - origin.lon_deg) * EARTH_RADIUS_M * np.cos(np.radians(origin.lat_deg))
+    return np.array([north, east, alt_m], dtype=np.float64)
+
+
+def body_to_neu(roll: float, pitch: float, heading: float) -> np.ndarray:
+    """(3, 3) rotation taking body (x nose, y right wing, z down) vectors to NEU.
+
+    Built from the aerospace 3-2-1 Euler angles (heading psi, pitch theta, roll phi), which map body axes
+    to NED; the last row is negated for up instead of down.
+    """
+    cr, sr = np.cos(roll), np.sin(roll)
+    cp, sp = np.cos(pitch), np.sin(pitch)
+    ch, sh = np.cos(heading), np.sin(heading)
+    body_to_ned = np.array(
+        [
+            [cp * ch, sr * sp * ch - cr * sh, cr * sp * ch + sr * sh],
+            [cp * sh, sr * sp * sh + cr * ch, cr * sp * sh - sr * ch],
+            [-sp, sr * cp, cr * cp],
+        ]
+    )
+    return body_to_ned * np.array([[1.0], [1.0], [-1.0]])
+
+
+def angle_between(a: np.ndarray, b: np.ndarray) -> float:
+    """Angle in radians between two 3-vectors (0 if either is zero)."""
+    na, nb = np.linalg.norm(a), np.linalg.norm(b)
+    if na < 1e-9 or nb < 1e-9:
+        return 0.0
+    return float(np.arccos(np.clip(np.dot(a, b) / (na * nb), -1.0, 1.0)))
+
+
+@dataclass(frozen=True)
+class Relative:
+    """Geometry of a target seen from an ownship (LAG's `get_AO_TA_R`, aircombat.md Sec. 5.6).
+
+    `ao` (aspect off): angle between own velocity and the line of sight; 0 = flying straight at it.
+    `ta` (target aspect): angle between the target's velocity and the line of sight; 0 = we sit on its tail.
+    `ata_nose`: angle between own body x-axis (the nose, where the gun points) and the line of sight.
+    `closure_mps`: rate at which the range shrinks. `side`: +1 if the target is to the right, -1 left.
+    """
+
+    range_m: float
+    ao: float
+    ta: float
+    ata_nose: float
+    closure_mps: float
+    side: float
+    dz_m: float
+
+
+def relative(own_pos, own_vel, own_nose, tgt_pos, tgt_vel) -> Relative:
+    """Relative geometry from own position/velocity/nose unit vector (NEU) to a target's position/velocity."""
+    los = np.asarray(tgt_pos) - np.asarray(own_pos)
+    rng = float(np.linalg.norm(los))
+    closure = -float(np.dot(los, np.asarray(tgt_vel) - np.asarray(own_vel))) / max(rng, 1e-9)
+    # right of the velocity in the horizontal plane: cross product's up component is negative (NEU is left-handed
+    # in (north, east) seen from above: east is 90 deg clockwise of north)
+    cross_up = own_vel[0] * los[1] - own_vel[1] * los[0]
+    return Relative(
+        range_m=rng,
+        ao=angle_between(own_vel, los),
+        ta=angle_between(tgt_vel, los),
+        ata_nose=angle_between(own_nose, los),
+        closure_mps=closure,
+        side=1.0 if cross_up >= 0 else -1.0,
+        dz_m=float(los[2]),
+    )
+
+
+def wrap_angle(angle: float) -> float:
+    """Wrap to (-pi, pi]."""
+    return float((angle + np.pi) % (2 * np.pi) - np.pi)

@@ -1,0 +1,140 @@
+"""A 3-DoF point-mass air-to-air missile with proportional navigation.
+
+Constants and equations are LAG's `MissileSimulator` ("AIM-9L-like"; shared notes, aircombat.md Sec. 6):
+7063 N of thrust for 3 s (g * Isp * mdot, Isp 120 s, mdot 6 kg/s), 84 kg at launch, c_D 0.4, 30 g limit,
+300 m kill radius, 60 s life, lost below 150 m/s or once the range has opened for 5 s. Guidance is PN on
+the line-of-sight rates with a gain decaying from 3 to 0 over the life. Stepped at the FDM rate.
+
+TART's extra rule (paper Sec. IV-B): a missile stays effective only while its launcher keeps the lock it
+fired with; `lock_break_tolerance_s` says how long a broken lock is forgiven (our choice: 1 s, the same
+time the lock needs to form).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from sims.aircombat.geometry import G
+
+FLYING, HIT, MISSED, DEFEATED = "flying", "hit", "miss", "defeated"
+
+
+@dataclass(frozen=True)
+class MissileConfig:
+    """LAG's missile constants (aircombat.md Sec. 6) plus TART's lock rule."""
+
+    burn_s: float = 3.0
+    isp_s: float = 120.0
+    mass_kg: float = 84.0
+    mass_flow_kgps: float = 6.0
+    length_m: float = 2.87
+    diameter_m: float = 0.127
+    drag_coefficient: float = 0.4  # LAG's code (its doc says 0.1)
+    max_g: float = 30.0
+    kill_radius_m: float = 300.0
+    life_s: float = 60.0
+    min_speed_mps: float = 150.0
+    opening_limit_s: float = 5.0  # a miss once the range has grown on every step of this long
+    navigation_gain: float = 3.0  # K(t) = gain * (life - t) / life
+    lock_break_tolerance_s: float = 1.0  # our choice: a broken lock is forgiven this long
+
+    @property
+    def thrust_n(self) -> float:
+        return G * self.isp_s * self.mass_flow_kgps  # 7063 N
+
+
+@dataclass
+class Missile:
+    """One missile in flight (mutable host state, stepped in place at the FDM rate).
+
+    Position and velocity are NEU metres; `launcher` is "ownship" or "opponent". The attitude is LAG's
+    (theta = flight-path angle, phi = track angle measured clockwise from north).
+    """
+
+    id: int
+    launcher: str
+    position_m: np.ndarray
+    velocity_mps: np.ndarray
+    config: MissileConfig = field(default_factory=MissileConfig)
+    time_s: float = 0.0
+    result: str = FLYING
+    lock_lost_s: float = 0.0
+    opening_s: float = 0.0
+    last_range_m: float = math.inf
+
+    @classmethod
+    def launch(cls, id: int, launcher: str, position_m, velocity_mps, config: MissileConfig) -> Missile:
+        """A missile leaving the launcher with its position and velocity (LAG: no launch kick)."""
+        return cls(id, launcher, np.array(position_m, float), np.array(velocity_mps, float), config)
+
+    @property
+    def active(self) -> bool:
+        return self.result == FLYING
+
+    @property
+    def speed_mps(self) -> float:
+        return float(np.linalg.norm(self.velocity_mps))
+
+    def range_to(self, position_m: np.ndarray) -> float:
+        return float(np.linalg.norm(np.asarray(position_m) - self.position_m))
+
+    def step(self, dt: float, target_position_m, target_velocity_mps, lock_held: bool = True) -> str:
+        """Advance one FDM step of `dt` s towards the target; returns the (possibly new) result.
+
+        `lock_held` says whether the launcher still holds its lock this step (TART's rule).
+        """
+        if not self.active:
+            return self.result
+        cfg = self.config
+        self.lock_lost_s = 0.0 if lock_held else self.lock_lost_s + dt
+        if self.lock_lost_s > cfg.lock_break_tolerance_s:
+            self.result = MISSED
+            return self.result
+        self._integrate(dt, np.asarray(target_position_m, float), np.asarray(target_velocity_mps, float))
+        self.time_s += dt
+        distance = self.range_to(target_position_m)
+        if distance < cfg.kill_radius_m:
+            self.result = HIT
+            return self.result
+        self.opening_s = self.opening_s + dt if distance > self.last_range_m else 0.0
+        self.last_range_m = distance
+        if self.time_s > cfg.life_s or self.speed_mps < cfg.min_speed_mps or self.opening_s >= cfg.opening_limit_s:
+            self.result = MISSED
+        return self.result
+
+    def _integrate(self, dt: float, target_pos: np.ndarray, target_vel: np.ndarray) -> None:
+        cfg = self.config
+        vn, ve, vu = self.velocity_mps
+        speed = max(math.sqrt(vn * vn + ve * ve + vu * vu), 1e-6)
+        theta = math.asin(max(-1.0, min(1.0, vu / speed)))  # flight-path angle
+        phi = math.atan2(ve, vn)  # track angle
+        # PN on LOS rates (LAG's beta_dot / eps_dot), in an east-north-up-like frame: x north, y east, z up
+        dx, dy, dz = target_pos - self.position_m
+        dvx, dvy, dvz = target_vel - self.velocity_mps
+        rxy2 = max(dx * dx + dy * dy, 1e-6)
+        rxy = math.sqrt(rxy2)
+        r2 = rxy2 + dz * dz
+        beta_dot = (dvy * dx - dvx * dy) / rxy2
+        eps_dot = (dvz * rxy2 - dz * (dx * dvx + dy * dvy)) / (r2 * rxy)
+        gain = cfg.navigation_gain * max(cfg.life_s - self.time_s, 0.0) / cfg.life_s
+        ny = float(np.clip(gain * speed / G * math.cos(theta) * beta_dot, -cfg.max_g, cfg.max_g))
+        nz = float(np.clip(gain * speed / G * eps_dot + math.cos(theta), -cfg.max_g, cfg.max_g))
+        burning = self.time_s < cfg.burn_s
+        thrust = cfg.thrust_n if burning else 0.0
+        mass = cfg.mass_kg - cfg.mass_flow_kgps * min(self.time_s, cfg.burn_s)
+        rho = 1.225 * math.exp(-max(self.position_m[2], 0.0) / 9300.0)  # LAG's exponential atmosphere
+        area = math.pi * (cfg.diameter_m / 2) ** 2
+        drag = 0.5 * cfg.drag_coefficient * area * rho * speed * speed
+        nx = (thrust - drag) / (mass * G)
+        speed_dot = G * (nx - math.sin(theta))
+        phi_dot = G * ny / (speed * max(math.cos(theta), 1e-3))
+        theta_dot = G * (nz - math.cos(theta)) / speed
+        speed = max(speed + speed_dot * dt, 0.0)
+        phi += phi_dot * dt
+        theta = max(-math.pi / 2, min(math.pi / 2, theta + theta_dot * dt))
+        self.velocity_mps = speed * np.array([math.cos(theta) * math.cos(phi), math.cos(theta) * math.sin(phi),
+                                              math.sin(theta)])  # fmt: skip
+        self.position_m = self.position_m + self.velocity_mps * dt

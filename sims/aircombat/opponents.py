@@ -1,0 +1,131 @@
+"""Scripted opponents: one pilot whose behaviour is data (`PilotConfig`), three presets for the scenarios.
+
+Everything flies on our own autopilot (`autopilot.py`); weapons obey the same rules and budgets as the
+ownship's, because the env masks the pilot's option exactly like the agent's.
+- EVADER (Easy): no weapons. Weaves away from an attacker in its rear hemisphere, pursues otherwise.
+- REACTIVE (Medium): lead pursuit; fires from a valid lock inside 9 km at most every 20 s, guns in the
+  envelope, defends against a missile inside 600 m and beams missiles inside 6 km.
+- PURSUER (Hard): aggressive lead pursuit at full afterburner, fires from any valid lock (14 km) every 5 s,
+  guns, defends. A substitute for the paper's learned pursuer (He et al. 2023), whose weights are not
+  public; a learned one is a later issue.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from sims.aircombat import autopilot as ap
+from sims.aircombat.aircraft import AircraftState
+from sims.aircombat.geometry import Relative, wrap_angle
+from sims.aircombat.missile import Missile
+from sims.aircombat.weapons import DEFENSE, GUN, MISSILE, NOOP
+
+
+@dataclass(frozen=True)
+class PilotConfig:
+    """A scripted pilot's behaviour. Distances in metres, times in seconds, angles in radians."""
+
+    name: str
+    cruise_speed_mps: float = 240.0
+    pursuit_speed_mps: float = 260.0  # plus closure on range (see `ScriptedPilot.act`)
+    lead_time_s: float = 0.0  # aim at target position + lead * target velocity (0 = pure pursuit)
+    lead_time_max_s: float = 0.0  # lead grows with range up to this (s); 0 keeps `lead_time_s`
+    evade_when_pursued: bool = False
+    evade_range_m: float = 6000.0
+    weave_angle_rad: float = math.radians(40.0)
+    weave_period_s: float = 12.0
+    fire_missiles: bool = False
+    max_launch_range_m: float = 14_000.0
+    launch_interval_s: float = 20.0
+    fire_gun: bool = False
+    use_countermeasures: bool = False
+    beam_range_m: float = 0.0  # turn the missile onto the beam when it is inside this range (0 = never)
+
+
+EVADER = PilotConfig("evader", cruise_speed_mps=230.0, evade_when_pursued=True)
+REACTIVE = PilotConfig(
+    "reactive", lead_time_s=1.0, fire_missiles=True, max_launch_range_m=9000.0, launch_interval_s=20.0,
+    fire_gun=True, use_countermeasures=True, beam_range_m=6000.0,
+)  # fmt: skip
+PURSUER = PilotConfig(
+    "pursuer", cruise_speed_mps=280.0, pursuit_speed_mps=300.0, lead_time_s=0.5, lead_time_max_s=2.0,
+    fire_missiles=True, max_launch_range_m=14_000.0, launch_interval_s=5.0, fire_gun=True, use_countermeasures=True,
+)  # fmt: skip
+PILOTS = {p.name: p for p in (EVADER, REACTIVE, PURSUER)}
+
+
+@dataclass(frozen=True)
+class PilotView:
+    """What a pilot sees at an agent step: itself, its target, their geometry, its valid options, and the
+    nearest missile in flight towards it (any range)."""
+
+    own: AircraftState
+    target: AircraftState
+    rel: Relative  # seen from `own`
+    mask: np.ndarray  # (4,) bool
+    incoming: Missile | None
+    time_s: float
+    floor_m: float
+
+
+class ScriptedPilot:
+    """Turns a `PilotView` into (option, FCS commands). Holds only the weave phase, reset per episode."""
+
+    def __init__(self, config: PilotConfig):
+        self.config = config
+        self.weave_sign = 1.0
+        self.last_launch_s = -math.inf
+
+    def reset(self, rng: np.random.Generator) -> None:
+        self.weave_sign = 1.0 if rng.random() < 0.5 else -1.0
+        self.last_launch_s = -math.inf
+
+    def act(self, view: PilotView) -> tuple[int, np.ndarray]:
+        """One agent step: the option requested and (4,) FCS commands."""
+        return self._option(view), self._controls(view)
+
+    def _option(self, view: PilotView) -> int:
+        cfg, mask = self.config, view.mask
+        if cfg.use_countermeasures and mask[DEFENSE]:
+            return DEFENSE
+        if cfg.fire_gun and mask[GUN]:
+            return GUN
+        if (cfg.fire_missiles and mask[MISSILE] and view.rel.range_m <= cfg.max_launch_range_m
+                and view.time_s - self.last_launch_s >= cfg.launch_interval_s):  # fmt: skip
+            self.last_launch_s = view.time_s
+            return MISSILE
+        return NOOP
+
+    def _controls(self, view: PilotView) -> np.ndarray:
+        cfg, own, target = self.config, view.own, view.target
+        if ap.near_floor(own, view.floor_m):
+            return ap.recover(own)
+        incoming = view.incoming
+        if cfg.beam_range_m > 0 and incoming is not None and incoming.range_to(own.position_m) < cfg.beam_range_m:
+            # beam: fly perpendicular to the missile's line of sight, which maximizes its LOS rate
+            to_missile = incoming.position_m - own.position_m
+            bearing = math.atan2(to_missile[1], to_missile[0])
+            side = 1.0 if wrap_angle(own.heading_rad - bearing) >= 0 else -1.0
+            return ap.hold(own, bearing + side * math.pi / 2, own.altitude_m - 300.0, cfg.pursuit_speed_mps)
+        if cfg.evade_when_pursued and view.rel.ao > math.pi / 2 and view.rel.range_m < cfg.evade_range_m:
+            # the attacker sits in the rear hemisphere: weave away from it
+            away = self._away(own, target)
+            if int(view.time_s / cfg.weave_period_s) % 2:
+                away += self.weave_sign * cfg.weave_angle_rad
+            else:
+                away -= self.weave_sign * cfg.weave_angle_rad
+            return ap.hold(own, away, target.altitude_m, cfg.cruise_speed_mps)
+        lead = cfg.lead_time_s
+        if cfg.lead_time_max_s > 0:
+            lead = min(cfg.lead_time_s + view.rel.range_m / 2000.0, cfg.lead_time_max_s)
+        aim = target.position_m + lead * target.velocity_mps
+        speed = float(np.clip(cfg.pursuit_speed_mps + 0.05 * (view.rel.range_m - 600.0), 150.0, 400.0))
+        return ap.pursue(own, aim, speed)
+
+    @staticmethod
+    def _away(own: AircraftState, target: AircraftState) -> float:
+        d = own.position_m - target.position_m
+        return math.atan2(d[1], d[0])

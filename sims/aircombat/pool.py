@@ -1,0 +1,421 @@
+"""A pool of host-simulator envs stepped as one batch, so the JAX policy runs once per step on all of them.
+
+`num_workers=0` steps the envs in a plain loop in this process (the fastest on 2 cores, aircombat.md
+Sec. 16); `num_workers=N` gives each of N processes a contiguous block of envs, with actions and outputs
+in one shared-memory block and only commands and episode dicts on the pipes. Both auto-reset in the same
+step, as `envs_jax/core.py` does: `obs` is the new episode's first observation, `info["final_obs"]` the
+one the step landed in. Env i is first reset with `seed + i`; later resets continue that env's own RNG.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import functools
+import multiprocessing as mp
+import time
+import traceback
+import weakref
+from collections.abc import Callable
+from dataclasses import dataclass
+from multiprocessing import connection
+from multiprocessing.shared_memory import SharedMemory
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+if TYPE_CHECKING:
+    import gymnasium
+
+# spawn, not fork: a parent that has imported JAX runs XLA threads, and a forked child inherits their
+# locks in whatever state they were (JAX warns; the child can deadlock). A spawned worker is a fresh
+# interpreter that imports numpy, this module and env_fn's module only; note that spawn also re-imports
+# the parent's main script as `__mp_main__` (skipped for `python -m pkg.__main__`), so an entry point
+# must guard its body with `if __name__ == "__main__"`. forkserver would be as safe but leaves a server
+# process behind for close() to account for.
+_START_METHOD = "spawn"
+
+Layout = dict[str, tuple[tuple[int, ...], str]]
+
+
+class WorkerError(RuntimeError):
+    """An env raised (in a worker or in-process); `env_index` names it and the message holds its traceback."""
+
+    def __init__(self, env_index: int, traceback_text: str):
+        super().__init__(f"env {env_index} of the pool raised:\n{traceback_text}")
+        self.env_index = env_index
+        self.traceback_text = traceback_text
+
+
+class PoolTimeoutError(TimeoutError):
+    """A worker did not answer within the pool's timeout. The pool is unusable afterwards: close() it."""
+
+
+def _offsets(layout: Layout) -> tuple[dict[str, int], int]:
+    """The byte offset of each array of `layout` in one buffer (8-byte aligned), and the buffer's size."""
+    offsets, end = {}, 0
+    for name, (shape, dtype) in layout.items():
+        offsets[name] = -(-end // 8) * 8
+        end = offsets[name] + int(np.prod(shape)) * np.dtype(dtype).itemsize
+    return offsets, end
+
+
+def _views(buffer: Any, layout: Layout) -> dict[str, np.ndarray]:
+    """The named arrays of `layout`, as views into `buffer` (shared memory, or a bytearray in-process)."""
+    offsets = _offsets(layout)[0]
+    return {
+        name: np.ndarray(shape, dtype, buffer=buffer, offset=offsets[name]) for name, (shape, dtype) in layout.items()
+    }
+
+
+@contextlib.contextmanager
+def _blame(index: int):
+    """Re-raise any exception of the block as a WorkerError naming env `index`."""
+    try:
+        yield
+    except Exception as exc:
+        raise WorkerError(index, traceback.format_exc()) from exc
+
+
+class _EnvRunner:
+    """Envs `first .. first + count - 1` of the pool; reads actions from and writes outputs to the pool arrays."""
+
+    def __init__(self, env_fn: Callable[[], gymnasium.Env], first: int, count: int):
+        self.first = first
+        self.envs = []
+        for index in range(first, first + count):
+            with _blame(index):
+                self.envs.append(env_fn())
+
+    def reset(self, arrays: dict[str, np.ndarray], seeds: list[int] | None) -> None:
+        """Reset every env (seeds[k] for env first + k, or each env's own RNG when None)."""
+        for k, env in enumerate(self.envs):
+            with _blame(self.first + k):
+                obs, info = env.reset(seed=None if seeds is None else seeds[k])
+                _write_first(arrays, self.first + k, obs, info)
+
+    def step(self, arrays: dict[str, np.ndarray]) -> list[tuple[int, dict]]:
+        """Step each env with its row of a_d / a_c, auto-resetting. -> [(env_index, info["episode"])] of the ended."""
+        episodes = []
+        for k, env in enumerate(self.envs):
+            index = self.first + k
+            with _blame(index):
+                # copy: an env may keep the action, and the shared row is overwritten next step
+                action = (int(arrays["a_d"][index]), arrays["a_c"][index].copy())
+                obs, reward, terminated, truncated, info = env.step(action)
+                arrays["final_obs"][index] = np.asarray(obs, np.float32).reshape(-1)
+                arrays["reward"][index] = reward
+                arrays["terminated"][index] = terminated
+                arrays["truncated"][index] = truncated
+                if terminated or truncated:
+                    episodes.append((index, dict(info.get("episode", {}))))
+                    obs, info = env.reset()
+                _write_first(arrays, index, obs, info)
+        return episodes
+
+    def close(self) -> None:
+        """Close every env."""
+        for env in self.envs:
+            env.close()
+
+
+def _write_first(arrays: dict[str, np.ndarray], index: int, obs: np.ndarray, info: dict) -> None:
+    arrays["obs"][index] = np.asarray(obs, np.float32).reshape(-1)
+    # all actions allowed when an env publishes no mask: the pool stays usable for plain gymnasium envs
+    arrays["action_mask"][index] = info["action_mask"] if "action_mask" in info else True
+
+
+def _worker_main(conn, env_fn, shm_name: str, layout: Layout, first: int, count: int, seeds: list | None) -> None:
+    """A worker's loop: build its envs (and reset them with `seeds` after a restart), then answer commands."""
+    shm = SharedMemory(name=shm_name)
+    arrays = _views(shm.buf, layout)
+    runner = None
+    try:
+        runner = _EnvRunner(env_fn, first, count)
+        if seeds is not None:
+            runner.reset(arrays, seeds)
+        conn.send(("ok", None))
+        while True:
+            command, payload = conn.recv()
+            if command == "close":
+                break
+            reply = runner.reset(arrays, payload) if command == "reset" else runner.step(arrays)
+            conn.send(("ok", reply))
+    except WorkerError as error:
+        conn.send(("error", (error.env_index, error.traceback_text)))
+    except (EOFError, KeyboardInterrupt):
+        pass  # the parent is gone, or Ctrl-C reached the whole process group: the parent reports it
+    finally:
+        if runner is not None:
+            runner.close()
+        del arrays  # the views pin shm.buf; close() fails while they exist
+        shm.close()
+
+
+@dataclass
+class _Worker:
+    process: Any  # multiprocessing Process
+    conn: Any  # parent end of its Pipe
+    first: int  # its envs are first .. first + count - 1
+    count: int
+    restarts: int = 0
+
+
+def _shutdown(workers: list[_Worker], runner: _EnvRunner | None, shm: SharedMemory | None, polite: list[bool]) -> None:
+    """Stop the workers (close command, then SIGTERM, then SIGKILL), close in-process envs, unlink the memory."""
+    for worker in workers if polite[0] else []:
+        with contextlib.suppress(OSError):  # already dead
+            worker.conn.send(("close", None))
+    deadline = time.monotonic() + (5.0 if polite[0] else 0.0)
+    for worker in workers:
+        worker.process.join(max(0.0, deadline - time.monotonic()))
+        for stop in (worker.process.terminate, worker.process.kill):
+            if worker.process.is_alive():
+                stop()
+                worker.process.join(2.0)
+        worker.conn.close()
+    workers.clear()
+    if runner is not None:
+        runner.close()
+    if shm is not None:
+        # BufferError: a caller still holds a view; the mapping goes with it, and unlink still frees the name
+        with contextlib.suppress(BufferError):
+            shm.close()
+        shm.unlink()
+
+
+class EnvPool:
+    """`num_envs` gymnasium envs stepped as one batch: in-process (num_workers=0) or in `num_workers` processes.
+
+    Shapes (N = num_envs, D = flat observation size, A = number of discrete actions, C = continuous size):
+      reset() -> obs (N, D) float32, info {"action_mask": (N, A) bool, "restarted": list[int]}
+      step(a_d (N,) int, a_c (N, C) float32) -> obs (N, D) float32, reward (N,) float32,
+        terminated (N,) bool, truncated (N,) bool, info {"action_mask": (N, A) bool, "final_obs": (N, D)
+        float32, "episodes": list[(env_index, episode dict)], "restarted": list[int]}
+    Returned arrays are copies, safe to keep.
+
+    A worker that dies (crash, signal, os._exit) is restarted with fresh envs, which are reset with seed
+    `seed + i + num_envs * r` on its r-th restart; their env indices are listed in info["restarted"] and
+    their step output is the fresh reset observation with reward 0, terminated False, truncated True and
+    final_obs the last observation the pool returned for them: the learner cuts the episode there and
+    bootstraps from that observation. Each wait on a worker is bounded by `timeout_s` (building and
+    restarting workers by `start_timeout_s`); in-process calls cannot be interrupted and have no timeout.
+    """
+
+    def __init__(
+        self,
+        env_fn: Callable[[], gymnasium.Env],
+        num_envs: int,
+        num_workers: int = 0,
+        seed: int = 0,
+        timeout_s: float = 60.0,
+        start_timeout_s: float = 120.0,
+    ):
+        if not 0 <= num_workers <= num_envs:
+            raise ValueError(f"need 0 <= num_workers <= num_envs, got {num_workers} workers for {num_envs} envs")
+        probe = env_fn()  # the spaces size the shared arrays before any worker exists
+        self.single_observation_space = probe.observation_space
+        self.single_action_space = probe.action_space
+        probe.close()
+        self.env_fn, self.num_envs, self.num_workers, self.seed = env_fn, num_envs, num_workers, seed
+        self.timeout_s, self.start_timeout_s = timeout_s, start_timeout_s
+        self.obs_dim = int(np.prod(self.single_observation_space.shape))
+        num_discrete = int(self.single_action_space[0].n)
+        self.action_dim = int(self.single_action_space[1].shape[0])
+        n, d = num_envs, self.obs_dim
+        # the shared arrays, env axis first: the envs write the first six, the parent the actions a_d, a_c
+        names = ("obs", "final_obs", "reward", "terminated", "truncated", "action_mask", "a_d", "a_c")
+        shapes = ((n, d), (n, d), (n,), (n,), (n,), (n, num_discrete), (n,), (n, self.action_dim))
+        dtypes = ("float32", "float32", "float32", "bool", "bool", "bool", "int64", "float32")
+        self._layout: Layout = dict(zip(names, zip(shapes, dtypes, strict=True), strict=True))
+        nbytes = _offsets(self._layout)[1]
+        self._workers: list[_Worker] = []
+        self._runner: _EnvRunner | None = None
+        self._shm: SharedMemory | None = None
+        self._polite = [True]  # cleared when a worker may be stuck, so close() does not wait on it
+        self._broken: str | None = None
+        self._has_reset = False
+        self._last_obs = np.zeros((n, d), np.float32)
+        if num_workers == 0:
+            self._arrays = _views(bytearray(nbytes), self._layout)
+            self._runner = _EnvRunner(env_fn, 0, num_envs)
+        else:
+            self._ctx = mp.get_context(_START_METHOD)
+            self._shm = SharedMemory(create=True, size=nbytes)
+            self._arrays = _views(self._shm.buf, self._layout)
+        # registered before any worker starts, so a failed start (or a pool never closed) still cleans up
+        self._finalizer = weakref.finalize(self, _shutdown, self._workers, self._runner, self._shm, self._polite)
+        blocks = np.array_split(np.arange(num_envs), max(num_workers, 1))
+        try:
+            for block in blocks if num_workers else []:
+                self._workers.append(self._start(int(block[0]), len(block)))
+            dead = self._wait(list(range(num_workers)), self.start_timeout_s, "start")[1]
+            if dead:
+                raise RuntimeError(self._death_message(dead, "while building its envs"))
+        except BaseException:
+            self.close()
+            raise
+
+    @property
+    def worker_pids(self) -> list[int]:
+        """Process ids of the live workers, in worker order ([] in-process)."""
+        return [worker.process.pid for worker in self._workers]
+
+    def reset(self, seed: int | None = None) -> tuple[np.ndarray, dict[str, Any]]:
+        """Reset every env: env i with `seed + i`; seed=None: the pool's seed at the first call, later each env's RNG.
+
+        Returns obs (N, D) float32 and info {"action_mask": (N, A) bool, "restarted": list[int]}.
+        """
+        self._check_usable()
+        if seed is None and not self._has_reset:
+            seed = self.seed
+        seeds = None if seed is None else [seed + i for i in range(self.num_envs)]
+        self._has_reset = True
+        with self._guard("reset"):
+            if self._runner is not None:
+                self._runner.reset(self._arrays, seeds)
+                restarted = []
+            else:
+                blocks = [None if seeds is None else seeds[w.first : w.first + w.count] for w in self._workers]
+                restarted = self._command("reset", blocks)[1]
+        obs = self._arrays["obs"].copy()
+        self._last_obs = obs.copy()
+        return obs, {"action_mask": self._arrays["action_mask"].copy(), "restarted": restarted}
+
+    def step(self, a_d: np.ndarray, a_c: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict]:
+        """Step every env once with a_d (N,) int and a_c (N, C) float32, auto-resetting the ended ones.
+
+        Returns (obs, reward, terminated, truncated, info) with the shapes of the class docstring.
+        """
+        self._check_usable()
+        if not self._has_reset:
+            raise RuntimeError("call reset() before the first step()")
+        a_d, a_c = np.asarray(a_d), np.asarray(a_c, np.float32)
+        want = ((self.num_envs,), (self.num_envs, self.action_dim))
+        if (a_d.shape, a_c.shape) != want:
+            raise ValueError(f"need a_d and a_c of shapes {want}, got {a_d.shape} and {a_c.shape}")
+        arrays = self._arrays
+        arrays["a_d"][:], arrays["a_c"][:] = a_d, a_c
+        with self._guard("step"):
+            if self._runner is not None:
+                episodes, restarted = self._runner.step(arrays), []
+            else:
+                replies, restarted = self._command("step", [None] * len(self._workers))
+                episodes = [episode for reply in replies if reply for episode in reply]
+                # a restarted env's row holds its fresh reset; mark the cut as a truncation (class docstring)
+                arrays["reward"][restarted] = 0.0
+                arrays["terminated"][restarted] = False
+                arrays["truncated"][restarted] = True
+                arrays["final_obs"][restarted] = self._last_obs[restarted]
+        obs = arrays["obs"].copy()
+        self._last_obs = obs.copy()
+        info = {
+            "action_mask": arrays["action_mask"].copy(),
+            "final_obs": arrays["final_obs"].copy(),
+            "episodes": sorted(episodes, key=lambda item: item[0]),
+            "restarted": restarted,
+        }
+        return obs, arrays["reward"].copy(), arrays["terminated"].copy(), arrays["truncated"].copy(), info
+
+    def close(self) -> None:
+        """Stop the workers (terminating stragglers), close the envs and unlink the shared memory; idempotent."""
+        self._broken = self._broken or "the pool is closed"
+        self._arrays = {}  # drop the views into the shared block before it is closed
+        self._finalizer()
+
+    def __enter__(self) -> EnvPool:
+        return self
+
+    def __exit__(self, *exc_info) -> None:
+        self.close()
+
+    def _check_usable(self) -> None:
+        if self._broken:
+            raise RuntimeError(f"the pool cannot be used: {self._broken}")
+
+    @contextlib.contextmanager
+    def _guard(self, what: str):
+        """Mark the pool unusable if anything escapes `what`: a half-done call leaves the envs out of step."""
+        try:
+            yield
+        except BaseException as error:
+            self._broken = f"{what} raised {type(error).__name__}: {next(iter(str(error).splitlines()), '')}"
+            raise
+
+    def _start(self, first: int, count: int, seeds: list[int] | None = None) -> _Worker:
+        parent_conn, child_conn = self._ctx.Pipe()
+        args = (child_conn, self.env_fn, self._shm.name, self._layout, first, count, seeds)
+        process = self._ctx.Process(target=_worker_main, args=args, daemon=True, name=f"EnvPool-envs-{first}")
+        process.start()
+        child_conn.close()  # so a dead worker reads as EOF on the parent's end
+        return _Worker(process, parent_conn, first, count)
+
+    def _command(self, command: str, payloads: list) -> tuple[list, list[int]]:
+        """Send `command` to every worker, collect the replies, restart the dead. -> (replies, restarted envs)."""
+        for worker, payload in zip(self._workers, payloads, strict=True):
+            with contextlib.suppress(OSError):  # a dead worker: _wait sees its sentinel
+                worker.conn.send((command, payload))
+        replies, dead = self._wait(list(range(len(self._workers))), self.timeout_s, command)
+        restarted = []
+        for index in dead:
+            old = self._workers[index]
+            old.process.join(0.1)
+            old.conn.close()
+            envs = range(old.first, old.first + old.count)
+            # fresh envs need a seed; a new one per restart so that a restart does not replay the first episodes
+            seeds = [self.seed + i + self.num_envs * (old.restarts + 1) for i in envs]
+            self._workers[index] = self._start(old.first, old.count, seeds)
+            self._workers[index].restarts = old.restarts + 1
+            if self._wait([index], self.start_timeout_s, "restart")[1]:
+                raise RuntimeError(self._death_message([index], "again while restarting"))
+            restarted.extend(envs)
+        return replies, restarted
+
+    def _wait(self, indices: list[int], timeout_s: float, what: str) -> tuple[list, list[int]]:
+        """Wait for one reply from each worker in `indices`. -> (replies by worker, None where dead; dead workers)."""
+        replies: list = [None] * len(self._workers)
+        pending, dead = set(indices), []
+        deadline = time.monotonic() + timeout_s
+        while pending:
+            remaining = deadline - time.monotonic()
+            waitables = [self._workers[i].conn for i in pending] + [self._workers[i].process.sentinel for i in pending]
+            ready = connection.wait(waitables, timeout=max(0.0, remaining)) if remaining > 0 else []
+            if not ready:
+                self._polite[0] = False  # the worker may be stuck in an env call: close() terminates it at once
+                names = ", ".join(self._describe(i) for i in sorted(pending))
+                raise PoolTimeoutError(f"no answer to {what!r} within {timeout_s:g} s from {names}")
+            for i in list(pending):
+                worker = self._workers[i]
+                if worker.conn not in ready and worker.process.sentinel not in ready:
+                    continue
+                pending.discard(i)
+                try:
+                    # a worker may answer and exit at once: read its pipe before believing the sentinel
+                    status, payload = worker.conn.recv() if worker.conn.poll() else ("dead", None)
+                except (EOFError, OSError):
+                    status, payload = "dead", None
+                if status == "error":
+                    raise WorkerError(*payload)
+                if status == "dead":
+                    dead.append(i)
+                else:
+                    replies[i] = payload
+        return replies, sorted(dead)
+
+    def _describe(self, index: int) -> str:
+        worker = self._workers[index]
+        return f"worker {index} (pid {worker.process.pid}, envs {worker.first}..{worker.first + worker.count - 1})"
+
+    def _death_message(self, indices: list[int], when: str) -> str:
+        codes = ", ".join(f"{self._describe(i)} exit code {self._workers[i].process.exitcode}" for i in indices)
+        return f"{codes}: died {when}; see its stderr (env_fn must be picklable and importable in a fresh interpreter)"
+
+
+def make_pool(scenario: Any, num_envs: int, num_workers: int = 0, seed: int = 0, **kw: Any) -> EnvPool:
+    """An `EnvPool` of `AirCombatEnv(scenario=scenario)` ("easy" | "medium" | "hard" | a ScenarioConfig).
+
+    kw go to `EnvPool` (timeout_s, start_timeout_s). Shapes as in `EnvPool`.
+    """
+    # imported here so that importing the pool loads neither jsbsim nor the env
+    from sims.aircombat.env import AirCombatEnv
+
+    return EnvPool(functools.partial(AirCombatEnv, scenario=scenario), num_envs, num_workers, seed, **kw)

@@ -1,0 +1,149 @@
+"""Scenario configs (paper Sec. IV-B.3) as data: start geometry distributions, opponent, weapons, rewards.
+
+A curriculum such as Bae et al. 2023's (pursuit geometry without weapons, then neutral geometry with
+weapons and countermeasures) is a schedule over these configs: `curriculum_stage`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from sims.aircombat.aircraft import InitialState
+from sims.aircombat.opponents import EVADER, PURSUER, REACTIVE, PilotConfig
+from sims.aircombat.rewards import RewardConfig
+from sims.aircombat.weapons import WeaponsConfig
+
+Range = tuple[float, float]  # (low, high), sampled uniformly
+
+
+@dataclass(frozen=True)
+class Geometry:
+    """The start geometry distribution, relative to the ownship, which starts at north = east = 0.
+
+    The opponent is placed at `range_m` along the bearing `bearing_rad` from the ownship's nose (0 = dead
+    ahead, positive = to the right), `altitude_offset_m` above it, heading `heading_offset_rad` from the
+    ownship's heading (0 = same heading, pi = opposite). Speeds are forward speeds.
+    """
+
+    ownship_altitude_m: Range = (5500.0, 6500.0)
+    ownship_heading_rad: Range = (0.0, 2 * math.pi)
+    ownship_speed_mps: Range = (230.0, 260.0)
+    range_m: Range = (2000.0, 3000.0)
+    bearing_rad: Range = (-0.2, 0.2)
+    altitude_offset_m: Range = (-200.0, 200.0)
+    heading_offset_rad: Range = (-0.3, 0.3)
+    opponent_speed_mps: Range = (220.0, 250.0)
+    mirror: bool = False  # also flip the bearing and heading offsets' signs at random (symmetric starts)
+
+    def sample(self, rng: np.random.Generator) -> tuple[InitialState, InitialState]:
+        """Initial states of (ownship, opponent)."""
+
+        def draw(bounds: Range) -> float:
+            return float(rng.uniform(*bounds)) if bounds[1] > bounds[0] else float(bounds[0])
+
+        heading = draw(self.ownship_heading_rad)
+        altitude = draw(self.ownship_altitude_m)
+        own = InitialState(0.0, 0.0, altitude, heading, draw(self.ownship_speed_mps))
+        sign = -1.0 if self.mirror and rng.random() < 0.5 else 1.0
+        bearing = heading + sign * draw(self.bearing_rad)
+        distance = draw(self.range_m)
+        opponent = InitialState(
+            north_m=distance * math.cos(bearing),
+            east_m=distance * math.sin(bearing),
+            altitude_m=altitude + draw(self.altitude_offset_m),
+            heading_rad=(heading + sign * draw(self.heading_offset_rad)) % (2 * math.pi),
+            speed_mps=draw(self.opponent_speed_mps),
+        )
+        return own, opponent
+
+
+@dataclass(frozen=True)
+class ScenarioConfig:
+    """Everything that defines an air-combat task. Rates: `sim_hz` FDM steps/s, `agent_hz` decisions/s."""
+
+    name: str
+    geometry: Geometry
+    opponent: PilotConfig
+    ownship_weapons: WeaponsConfig = field(default_factory=WeaponsConfig)
+    opponent_weapons: WeaponsConfig = field(default_factory=WeaponsConfig)
+    reward: RewardConfig = field(default_factory=RewardConfig)
+    sim_hz: int = 60
+    agent_hz: int = 10
+    max_steps: int = 1800  # 3 min at 10 Hz (paper Sec. IV-B)
+    floor_m: float = 2500.0  # LAG's altitude floor (aircombat.md Sec. 10); below it counts as a crash
+    max_load_g: float = 10.0  # LAG's overload limit, checked after `overload_grace_s`
+    overload_grace_s: float = 10.0
+    collision_m: float = 30.0  # closer than this is a mid-air collision: both lost, counted as a crash
+    trim: bool = False  # JSBSim's trim at reset (see Aircraft: off keeps seeded resets bitwise repeatable)
+
+    def __post_init__(self):
+        if self.sim_hz <= 0 or self.agent_hz <= 0 or self.sim_hz % self.agent_hz:
+            raise ValueError(f"ScenarioConfig: sim_hz ({self.sim_hz}) must be a positive multiple of "
+                             f"agent_hz ({self.agent_hz})")  # fmt: skip
+        if self.max_steps <= 0:
+            raise ValueError(f"ScenarioConfig.max_steps must be positive, got {self.max_steps}")
+        if not 0 <= self.floor_m < self.geometry.ownship_altitude_m[0]:
+            raise ValueError(f"ScenarioConfig.floor_m ({self.floor_m}) must lie below the start altitudes")
+        if not isinstance(self.opponent, PilotConfig):
+            raise ValueError(f"ScenarioConfig.opponent must be a PilotConfig, got {self.opponent!r}")
+
+    @property
+    def substeps(self) -> int:
+        return self.sim_hz // self.agent_hz
+
+
+NO_WEAPONS = WeaponsConfig(missiles_enabled=False, gun_enabled=False, countermeasures_enabled=False)
+
+# Easy: pursuit geometry, the ownship 2-3 km behind an unarmed evader flying roughly the same way.
+EASY = ScenarioConfig(
+    "easy",
+    Geometry(range_m=(2000.0, 3000.0), bearing_rad=(-0.2, 0.2), heading_offset_rad=(-0.3, 0.3)),
+    opponent=EVADER,
+    opponent_weapons=NO_WEAPONS,
+)
+# Medium: neutral start with opposite headings, laterally offset so the jets pass and merge after ~one turn.
+MEDIUM = ScenarioConfig(
+    "medium",
+    Geometry(range_m=(9000.0, 12000.0), bearing_rad=(0.35, 0.6), heading_offset_rad=(math.pi - 0.2, math.pi + 0.2),
+             opponent_speed_mps=(230.0, 260.0), mirror=True),
+    opponent=REACTIVE,
+)  # fmt: skip
+# Hard: neutral start with an immediate merge (head-on) against the armed pursuer.
+HARD = ScenarioConfig(
+    "hard",
+    Geometry(range_m=(8000.0, 11000.0), bearing_rad=(-0.08, 0.08), heading_offset_rad=(math.pi - 0.1, math.pi + 0.1),
+             opponent_speed_mps=(240.0, 270.0), mirror=True),
+    opponent=PURSUER,
+)  # fmt: skip
+SCENARIOS = {s.name: s for s in (EASY, MEDIUM, HARD)}
+
+
+def get_scenario(scenario: str | ScenarioConfig) -> ScenarioConfig:
+    """A scenario by name ("easy", "medium", "hard") or a config passed through; anything else is an error."""
+    if isinstance(scenario, ScenarioConfig):
+        return scenario
+    if isinstance(scenario, str) and scenario.lower() in SCENARIOS:
+        return SCENARIOS[scenario.lower()]
+    raise ValueError(f"unknown air-combat scenario {scenario!r}: use one of {sorted(SCENARIOS)} or a ScenarioConfig")
+
+
+# Bae et al. 2023's curriculum as a schedule: (fraction of training at which the stage starts, scenario).
+CURRICULUM = (
+    (0.0, replace(EASY, name="curriculum-pursuit", ownship_weapons=NO_WEAPONS)),
+    (0.3, replace(MEDIUM, name="curriculum-neutral")),
+    (0.7, HARD),
+)
+
+
+def curriculum_stage(progress: float, stages=CURRICULUM) -> ScenarioConfig:
+    """The scenario of the last stage whose start fraction is <= `progress` (in [0, 1])."""
+    if not 0.0 <= progress <= 1.0:
+        raise ValueError(f"curriculum progress must be in [0, 1], got {progress}")
+    current = stages[0][1]
+    for start, scenario in stages:
+        if progress >= start:
+            current = scenario
+    return current
