@@ -35,6 +35,12 @@ def controls_from_action(a_c: np.ndarray) -> np.ndarray:
     return np.array([2 * a[0] - 1, 2 * a[1] - 1, 2 * a[2] - 1, a[3]])
 
 
+def action_from_controls(controls: np.ndarray) -> np.ndarray:
+    """Inverse of `controls_from_action`: (4,) FCS commands -> (4,) float32 a_c in [0, 1]."""
+    c = np.asarray(controls, dtype=np.float64)
+    return np.clip([(c[0] + 1) / 2, (c[1] + 1) / 2, (c[2] + 1) / 2, c[3]], 0.0, 1.0).astype(np.float32)
+
+
 class _Side:
     """One aircraft's episode state: its FDM, last state, arsenal and fate."""
 
@@ -249,6 +255,19 @@ class AirCombatEnv(gym.Env):
         self._own_mask = weapons.action_mask(self._own.arsenal, self._own_rel, self._own_threat, time_s) & alive
         self._opp_mask = weapons.action_mask(self._opp.arsenal, self._opp_rel, self._opp_threat, time_s) & alive
         self._own_mask[0] = self._opp_mask[0] = True
+
+    def pilot_view(self, side: str = OWNSHIP) -> PilotView:
+        """What a scripted pilot flying `side` ("ownship" or "opponent") would see now (see `ScriptedPilot`).
+
+        With `opponents.ScriptedPilot(...).act(env.pilot_view())` and `action_from_controls`, the ownship can be
+        flown by the same scripts as the opponents (tests and baselines do).
+        """
+        if side not in (OWNSHIP, OPPONENT):
+            raise ValueError(f"pilot_view side must be {OWNSHIP!r} or {OPPONENT!r}, got {side!r}")
+        me, other = (self._own, self._opp) if side == OWNSHIP else (self._opp, self._own)
+        rel, mask = (self._own_rel, self._own_mask) if side == OWNSHIP else (self._opp_rel, self._opp_mask)
+        return PilotView(me.state, other.state, rel, mask.copy(), self._incoming(side),
+                         self._steps * self._agent_dt, self.scenario.floor_m)  # fmt: skip
 
     def _incoming(self, defender: str) -> Missile | None:
         position = (self._own if defender == OWNSHIP else self._opp).state.position_m

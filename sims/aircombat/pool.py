@@ -1,10 +1,8 @@
 """A pool of host-simulator envs stepped as one batch, so the JAX policy runs once per step on all of them.
 
-`num_workers=0` steps the envs in a plain loop in this process (the fastest on 2 cores, aircombat.md
-Sec. 16); `num_workers=N` gives each of N processes a contiguous block of envs, with actions and outputs
-in one shared-memory block and only commands and episode dicts on the pipes. Both auto-reset in the same
-step, as `envs_jax/core.py` does: `obs` is the new episode's first observation, `info["final_obs"]` the
-one the step landed in. Env i is first reset with `seed + i`; later resets continue that env's own RNG.
+In-process (`num_workers=0`, the fastest on 2 cores: aircombat.md Sec. 16) or in worker processes that
+share actions and outputs through one shared-memory block; both auto-reset in the same step, as
+`envs_jax/core.py` does (`info["final_obs"]` kept). Env i is first reset with `seed + i`.
 """
 
 from __future__ import annotations
@@ -12,8 +10,11 @@ from __future__ import annotations
 import contextlib
 import functools
 import multiprocessing as mp
+import pickle
+import sys
 import time
 import traceback
+import types
 import weakref
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -26,12 +27,10 @@ import numpy as np
 if TYPE_CHECKING:
     import gymnasium
 
-# spawn, not fork: a parent that has imported JAX runs XLA threads, and a forked child inherits their
-# locks in whatever state they were (JAX warns; the child can deadlock). A spawned worker is a fresh
-# interpreter that imports numpy, this module and env_fn's module only; note that spawn also re-imports
-# the parent's main script as `__mp_main__` (skipped for `python -m pkg.__main__`), so an entry point
-# must guard its body with `if __name__ == "__main__"`. forkserver would be as safe but leaves a server
-# process behind for close() to account for.
+# spawn, not fork: a parent that has imported JAX runs XLA threads, and a forked child inherits their locks
+# in whatever state they were (JAX warns; the child can deadlock). A spawned worker is a fresh interpreter
+# that imports numpy, this module and env_fn's module only (_hidden_main); forkserver, as safe, leaves a
+# server process behind.
 _START_METHOD = "spawn"
 
 Layout = dict[str, tuple[tuple[int, ...], str]]
@@ -50,21 +49,33 @@ class PoolTimeoutError(TimeoutError):
     """A worker did not answer within the pool's timeout. The pool is unusable afterwards: close() it."""
 
 
-def _offsets(layout: Layout) -> tuple[dict[str, int], int]:
-    """The byte offset of each array of `layout` in one buffer (8-byte aligned), and the buffer's size."""
-    offsets, end = {}, 0
-    for name, (shape, dtype) in layout.items():
-        offsets[name] = -(-end // 8) * 8
-        end = offsets[name] + int(np.prod(shape)) * np.dtype(dtype).itemsize
-    return offsets, end
+def _nbytes(layout: Layout) -> int:
+    """The size of a buffer holding the arrays of `layout`, each padded to 8 bytes (the layout `_views` uses)."""
+    return sum((int(np.prod(shape)) * np.dtype(dtype).itemsize + 7) // 8 * 8 for shape, dtype in layout.values())
 
 
 def _views(buffer: Any, layout: Layout) -> dict[str, np.ndarray]:
-    """The named arrays of `layout`, as views into `buffer` (shared memory, or a bytearray in-process)."""
-    offsets = _offsets(layout)[0]
-    return {
-        name: np.ndarray(shape, dtype, buffer=buffer, offset=offsets[name]) for name, (shape, dtype) in layout.items()
-    }
+    """The named arrays of `layout` as views into `buffer` (shared memory, or a bytearray in-process)."""
+    arrays, offset = {}, 0
+    for name, (shape, dtype) in layout.items():
+        arrays[name] = np.ndarray(shape, dtype, buffer=buffer, offset=offset)
+        offset += (arrays[name].nbytes + 7) // 8 * 8
+    return arrays
+
+
+@contextlib.contextmanager
+def _hidden_main():
+    """Show multiprocessing a bare __main__ while a worker starts, so that spawn does not re-run the main script.
+
+    An entry point importing JAX at the top would load it into every worker (1.2 s and 120 MB each, measured
+    here). The price: env_fn cannot live in the main script (pickling it then fails in the parent, clearly).
+    """
+    main = sys.modules["__main__"]
+    sys.modules["__main__"] = types.ModuleType("__main__")
+    try:
+        yield
+    finally:
+        sys.modules["__main__"] = main
 
 
 @contextlib.contextmanager
@@ -227,7 +238,7 @@ class EnvPool:
         shapes = ((n, d), (n, d), (n,), (n,), (n,), (n, num_discrete), (n,), (n, self.action_dim))
         dtypes = ("float32", "float32", "float32", "bool", "bool", "bool", "int64", "float32")
         self._layout: Layout = dict(zip(names, zip(shapes, dtypes, strict=True), strict=True))
-        nbytes = _offsets(self._layout)[1]
+        nbytes = _nbytes(self._layout)
         self._workers: list[_Worker] = []
         self._runner: _EnvRunner | None = None
         self._shm: SharedMemory | None = None
@@ -250,7 +261,7 @@ class EnvPool:
                 self._workers.append(self._start(int(block[0]), len(block)))
             dead = self._wait(list(range(num_workers)), self.start_timeout_s, "start")[1]
             if dead:
-                raise RuntimeError(self._death_message(dead, "while building its envs"))
+                raise RuntimeError(f"{self._describe(dead[0])} died while building its envs; see its stderr")
         except BaseException:
             self.close()
             raise
@@ -266,8 +277,7 @@ class EnvPool:
         Returns obs (N, D) float32 and info {"action_mask": (N, A) bool, "restarted": list[int]}.
         """
         self._check_usable()
-        if seed is None and not self._has_reset:
-            seed = self.seed
+        seed = self.seed if seed is None and not self._has_reset else seed
         seeds = None if seed is None else [seed + i for i in range(self.num_envs)]
         self._has_reset = True
         with self._guard("reset"):
@@ -345,7 +355,12 @@ class EnvPool:
         parent_conn, child_conn = self._ctx.Pipe()
         args = (child_conn, self.env_fn, self._shm.name, self._layout, first, count, seeds)
         process = self._ctx.Process(target=_worker_main, args=args, daemon=True, name=f"EnvPool-envs-{first}")
-        process.start()
+        try:
+            with _hidden_main():
+                process.start()
+        except (pickle.PicklingError, AttributeError, TypeError) as error:
+            parent_conn.close()
+            raise TypeError(f"env_fn must be picklable, from a module other than __main__: {error}") from error
         child_conn.close()  # so a dead worker reads as EOF on the parent's end
         return _Worker(process, parent_conn, first, count)
 
@@ -366,7 +381,7 @@ class EnvPool:
             self._workers[index] = self._start(old.first, old.count, seeds)
             self._workers[index].restarts = old.restarts + 1
             if self._wait([index], self.start_timeout_s, "restart")[1]:
-                raise RuntimeError(self._death_message([index], "again while restarting"))
+                raise RuntimeError(f"{self._describe(index)} died again while restarting; see its stderr")
             restarted.extend(envs)
         return replies, restarted
 
@@ -403,11 +418,10 @@ class EnvPool:
 
     def _describe(self, index: int) -> str:
         worker = self._workers[index]
-        return f"worker {index} (pid {worker.process.pid}, envs {worker.first}..{worker.first + worker.count - 1})"
-
-    def _death_message(self, indices: list[int], when: str) -> str:
-        codes = ", ".join(f"{self._describe(i)} exit code {self._workers[i].process.exitcode}" for i in indices)
-        return f"{codes}: died {when}; see its stderr (env_fn must be picklable and importable in a fresh interpreter)"
+        code = "" if worker.process.exitcode is None else f", exit code {worker.process.exitcode}"
+        return (
+            f"worker {index} (pid {worker.process.pid}, envs {worker.first}..{worker.first + worker.count - 1}{code})"
+        )
 
 
 def make_pool(scenario: Any, num_envs: int, num_workers: int = 0, seed: int = 0, **kw: Any) -> EnvPool:

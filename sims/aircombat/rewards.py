@@ -43,7 +43,9 @@ def tail_chase_potential(rel: Relative, config: RewardConfig) -> float:
 def step_reward(rel: Relative, config: RewardConfig, max_steps: int, *, killed: bool, shot_down: bool,
                 crashed: bool, fired_missile: bool, fired_countermeasure: bool) -> float:  # fmt: skip
     """The ownship's reward for one agent step (see the module docstring)."""
-    reward = config.tail_chase_weight * tail_chase_potential(rel, config) / max_steps
+    potential = tail_chase_potential(rel, config)
+    # a non-finite state (a crash step) has no geometry to shape from
+    reward = config.tail_chase_weight * potential / max_steps if math.isfinite(potential) else 0.0
     reward += config.kill_reward * killed
     reward -= config.shot_down_penalty * shot_down + config.crash_penalty * crashed
     reward -= config.missile_cost * fired_missile + config.countermeasure_cost * fired_countermeasure
