@@ -53,7 +53,8 @@ def test_registered_spaces_and_info_fields():
     env = gym.make("tart/AirCombat-v0", scenario="medium")
     assert isinstance(env.action_space, gym.spaces.Tuple)
     assert env.action_space[0] == gym.spaces.Discrete(4)
-    assert env.action_space[1].shape == (4,) and env.action_space[1].low.min() == 0 and env.action_space[1].high.max() == 1
+    box = env.action_space[1]
+    assert box.shape == (4,) and box.low.min() == 0 and box.high.max() == 1
     assert env.observation_space.dtype == np.float32 and len(env.observation_space.shape) == 1
     obs, info = env.reset(seed=0)
     assert obs in env.observation_space

@@ -39,8 +39,8 @@ def fly(missile, target_pos, target_vel, seconds, lock=lambda t: True):
     return missile.result, missile.time_s
 
 
-def launch(velocity=(250.0, 0.0, 0.0), config=MissileConfig()):
-    return Missile.launch(0, "ownship", [0.0, 0.0, 6000.0], velocity, config)
+def launch(velocity=(250.0, 0.0, 0.0), config=None):
+    return Missile.launch(0, "ownship", [0.0, 0.0, 6000.0], velocity, config or MissileConfig())
 
 
 @pytest.mark.parametrize("behind_m, hit_s", [(3000, 12.5), (5000, 23.0), (8000, 48.0)])

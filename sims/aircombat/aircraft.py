@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from sims.aircombat import properties as props
-from sims.aircombat.geometry import FT, Origin, body_to_neu, geodetic_to_neu, neu_to_geodetic
+from sims.aircombat.geometry import FT, Origin, body_to_neu, geodetic_to_neu, neu_to_geodetic, nose_vector
 
 DEFAULT_ORIGIN = Origin()
 
@@ -62,9 +62,9 @@ class AircraftState:
         return float(self.position_m[2])
 
     @property
-    def nose(self) -> np.ndarray:
-        """(3,) unit body x-axis in NEU: where the nose (and the gun) points."""
-        return body_to_neu(self.roll_rad, self.pitch_rad, self.heading_rad)[:, 0]
+    def nose(self) -> tuple[float, float, float]:
+        """Unit body x-axis in NEU: where the nose (and the gun) points."""
+        return nose_vector(self.roll_rad, self.pitch_rad, self.heading_rad)
 
     @property
     def to_body(self) -> np.ndarray:
@@ -72,12 +72,14 @@ class AircraftState:
         return body_to_neu(self.roll_rad, self.pitch_rad, self.heading_rad).T
 
     def is_finite(self) -> bool:
-        return bool(
-            np.all(np.isfinite(self.position_m))
-            and np.all(np.isfinite(self.velocity_mps))
-            and np.all(np.isfinite(self.rates_rps))
-            and np.all(np.isfinite(self.load_g))
-            and math.isfinite(self.roll_rad + self.pitch_rad + self.heading_rad + self.airspeed_mps)
+        # one sum is non-finite iff some term is (or terms overflow to inf, which is a crash just the same)
+        return math.isfinite(
+            float(self.position_m.sum() + self.velocity_mps.sum() + self.rates_rps.sum() + self.load_g.sum())
+            + self.roll_rad
+            + self.pitch_rad
+            + self.heading_rad
+            + self.airspeed_mps
+            + self.alpha_rad
         )
 
 
@@ -101,6 +103,8 @@ class Aircraft:
         self.origin = origin
         self.trim = trim
         self.sim_hz = sim_hz
+        north, east, _ = geodetic_to_neu(origin.lat_deg + 1.0, origin.lon_deg + 1.0, 0.0, origin)
+        self._m_per_deg_lat, self._m_per_deg_lon = float(north), float(east)  # flat earth: geometry.py
         self.rebuild()
 
     def rebuild(self) -> None:
@@ -166,12 +170,17 @@ class Aircraft:
 
     def read(self) -> AircraftState:
         """The current state in SI units and the local frame."""
-        (lat, lon, h_ft, roll, pitch, heading, vn, ve, vd, vc, vt, mach, p, q, r, alpha, nx, ny, nz, t) = (
+        (lat, lon, h_ft, roll, pitch, heading, vn, ve, vd, vc, vt, mach, p, q, r, alpha, nx, ny, nz, t) = [
             n.get_double_value() for n in self._state_nodes
-        )
-        position = geodetic_to_neu(lat, lon, h_ft * FT, self.origin)
+        ]
         return AircraftState(
-            position_m=position,
+            position_m=np.array(
+                [
+                    (lat - self.origin.lat_deg) * self._m_per_deg_lat,
+                    (lon - self.origin.lon_deg) * self._m_per_deg_lon,
+                    h_ft * FT,
+                ]
+            ),  # fmt: skip
             velocity_mps=np.array([vn * FT, ve * FT, -vd * FT]),
             roll_rad=roll,
             pitch_rad=pitch,

@@ -222,7 +222,8 @@ class AirCombatEnv(gym.Env):
                 side.alive, side.lost_to = False, cause
                 events.append(f"{side.name} crashed ({cause})")
         if self._own.alive and self._opp.alive:
-            gap = np.linalg.norm(self._own.state.position_m - self._opp.state.position_m)
+            dx, dy, dz = (self._own.state.position_m - self._opp.state.position_m).tolist()
+            gap = math.sqrt(dx * dx + dy * dy + dz * dz)
             if gap < cfg.collision_m:
                 for side in (self._own, self._opp):
                     side.alive, side.lost_to = False, "collision"

@@ -7,6 +7,7 @@ pymap3d (LAG converts with `pymap3d.geodetic2ned`; see shared notes, aircombat.m
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -58,12 +59,17 @@ def body_to_neu(roll: float, pitch: float, heading: float) -> np.ndarray:
     return body_to_ned * np.array([[1.0], [1.0], [-1.0]])
 
 
-def angle_between(a: np.ndarray, b: np.ndarray) -> float:
-    """Angle in radians between two 3-vectors (0 if either is zero)."""
-    na, nb = np.linalg.norm(a), np.linalg.norm(b)
+def angle_between(a, b) -> float:
+    """Angle in radians between two 3-vectors (0 if either is zero). Scalar math: this runs several times per
+    agent step, where numpy's per-call overhead on 3-vectors costs more than the arithmetic."""
+    ax, ay, az = a
+    bx, by, bz = b
+    na = math.sqrt(ax * ax + ay * ay + az * az)
+    nb = math.sqrt(bx * bx + by * by + bz * bz)
     if na < 1e-9 or nb < 1e-9:
         return 0.0
-    return float(np.arccos(np.clip(np.dot(a, b) / (na * nb), -1.0, 1.0)))
+    c = (ax * bx + ay * by + az * bz) / (na * nb)
+    return math.acos(-1.0 if c < -1.0 else 1.0 if c > 1.0 else c)
 
 
 @dataclass(frozen=True)
@@ -87,23 +93,34 @@ class Relative:
 
 def relative(own_pos, own_vel, own_nose, tgt_pos, tgt_vel) -> Relative:
     """Relative geometry from own position/velocity/nose unit vector (NEU) to a target's position/velocity."""
-    los = np.asarray(tgt_pos) - np.asarray(own_pos)
-    rng = float(np.linalg.norm(los))
-    closure = -float(np.dot(los, np.asarray(tgt_vel) - np.asarray(own_vel))) / max(rng, 1e-9)
-    # right of the velocity in the horizontal plane: cross product's up component is negative (NEU is left-handed
-    # in (north, east) seen from above: east is 90 deg clockwise of north)
-    cross_up = own_vel[0] * los[1] - own_vel[1] * los[0]
+    px, py, pz = own_pos
+    qx, qy, qz = tgt_pos
+    lx, ly, lz = qx - px, qy - py, qz - pz
+    rng = math.sqrt(lx * lx + ly * ly + lz * lz)
+    ux, uy, uz = own_vel
+    vx, vy, vz = tgt_vel
+    closure = -(lx * (vx - ux) + ly * (vy - uy) + lz * (vz - uz)) / max(rng, 1e-9)
+    los = (lx, ly, lz)
+    # target to the right of the ground track: the (north, east) cross product velocity x LOS is positive
+    # (east lies 90 deg clockwise of north seen from above)
+    cross = ux * ly - uy * lx
     return Relative(
         range_m=rng,
         ao=angle_between(own_vel, los),
         ta=angle_between(tgt_vel, los),
         ata_nose=angle_between(own_nose, los),
         closure_mps=closure,
-        side=1.0 if cross_up >= 0 else -1.0,
-        dz_m=float(los[2]),
+        side=1.0 if cross >= 0 else -1.0,
+        dz_m=lz,
     )
 
 
 def wrap_angle(angle: float) -> float:
-    """Wrap to (-pi, pi]."""
-    return float((angle + np.pi) % (2 * np.pi) - np.pi)
+    """Wrap to [-pi, pi)."""
+    return (angle + math.pi) % (2 * math.pi) - math.pi
+
+
+def nose_vector(roll: float, pitch: float, heading: float) -> tuple[float, float, float]:
+    """The body x-axis (nose) in NEU: the first column of `body_to_neu`, which does not depend on roll."""
+    cp = math.cos(pitch)
+    return (cp * math.cos(heading), cp * math.sin(heading), math.sin(pitch))

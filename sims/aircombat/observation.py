@@ -90,5 +90,7 @@ def observe(own: AircraftState, target: AircraftState, rel: Relative, arsenal: A
         float(threat is not None), threat_range, *threat_los, arsenal.missiles_left, arsenal.countermeasures_left,
         own_in_flight, arsenal.health, time_fraction,
     ])  # fmt: skip
-    obs = np.nan_to_num((raw - _CENTER) / _HALF_WIDTH, nan=0.0, posinf=CLIP, neginf=-CLIP)
-    return np.clip(obs, -CLIP, CLIP).astype(np.float32)
+    obs = (raw - _CENTER) / _HALF_WIDTH
+    if not math.isfinite(obs.sum()):  # nan_to_num costs more than the rest of this function: only on a crash
+        obs = np.nan_to_num(obs, nan=0.0, posinf=CLIP, neginf=-CLIP)
+    return np.clip(obs, -CLIP, CLIP, out=obs).astype(np.float32)
