@@ -14,7 +14,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from sims.aircombat import properties as props
-from sims.aircombat.geometry import FT, Origin, body_to_neu, geodetic_to_neu, neu_to_geodetic, nose_vector
+from sims.aircombat.geometry import FT, Origin, geodetic_to_neu, neu_to_body, neu_to_geodetic, nose_vector
+
+Vector = tuple[float, float, float]
 
 DEFAULT_ORIGIN = Origin()
 
@@ -41,20 +43,22 @@ class InitialState:
 class AircraftState:
     """A snapshot of one aircraft in SI units and the local NEU frame.
 
+    Vectors are 3-tuples of floats, not numpy arrays: the env reads two states and does a few dozen small
+    vector operations per agent step, where numpy's per-call cost exceeded the arithmetic several times.
     `load_g` is the pilot load factor (nx, ny, nz) in g, body axes; nz is -1 in level flight (JSBSim).
     """
 
-    position_m: np.ndarray  # (3,) north, east, up
-    velocity_mps: np.ndarray  # (3,) north, east, up
+    position_m: Vector  # north, east, up
+    velocity_mps: Vector  # north, east, up
     roll_rad: float
     pitch_rad: float
     heading_rad: float
     airspeed_mps: float  # calibrated
     true_airspeed_mps: float
     mach: float
-    rates_rps: np.ndarray  # (3,) body p, q, r
+    rates_rps: Vector  # body p, q, r
     alpha_rad: float
-    load_g: np.ndarray  # (3,)
+    load_g: Vector
     time_s: float
 
     @property
@@ -66,21 +70,20 @@ class AircraftState:
         """Unit body x-axis in NEU: where the nose (and the gun) points."""
         return nose_vector(self.roll_rad, self.pitch_rad, self.heading_rad)
 
+    def to_body(self, vector) -> Vector:
+        """A NEU vector in body axes (x nose, y right wing, z down)."""
+        return neu_to_body(self.roll_rad, self.pitch_rad, self.heading_rad, vector)
+
     @property
-    def to_body(self) -> np.ndarray:
-        """(3, 3) rotation taking NEU vectors into body axes (x nose, y right wing, z down)."""
-        return body_to_neu(self.roll_rad, self.pitch_rad, self.heading_rad).T
+    def speed_mps(self) -> float:
+        """Inertial speed (m/s)."""
+        vx, vy, vz = self.velocity_mps
+        return math.sqrt(vx * vx + vy * vy + vz * vz)
 
     def is_finite(self) -> bool:
         # one sum is non-finite iff some term is (or terms overflow to inf, which is a crash just the same)
-        return math.isfinite(
-            float(self.position_m.sum() + self.velocity_mps.sum() + self.rates_rps.sum() + self.load_g.sum())
-            + self.roll_rad
-            + self.pitch_rad
-            + self.heading_rad
-            + self.airspeed_mps
-            + self.alpha_rad
-        )
+        total = sum(self.position_m) + sum(self.velocity_mps) + sum(self.rates_rps) + sum(self.load_g)
+        return math.isfinite(total + self.roll_rad + self.pitch_rad + self.heading_rad + self.airspeed_mps)
 
 
 class Aircraft:
@@ -174,22 +177,20 @@ class Aircraft:
             n.get_double_value() for n in self._state_nodes
         ]
         return AircraftState(
-            position_m=np.array(
-                [
-                    (lat - self.origin.lat_deg) * self._m_per_deg_lat,
-                    (lon - self.origin.lon_deg) * self._m_per_deg_lon,
-                    h_ft * FT,
-                ]
-            ),  # fmt: skip
-            velocity_mps=np.array([vn * FT, ve * FT, -vd * FT]),
+            position_m=(
+                (lat - self.origin.lat_deg) * self._m_per_deg_lat,
+                (lon - self.origin.lon_deg) * self._m_per_deg_lon,
+                h_ft * FT,
+            ),
+            velocity_mps=(vn * FT, ve * FT, -vd * FT),
             roll_rad=roll,
             pitch_rad=pitch,
             heading_rad=heading,
             airspeed_mps=vc * FT,
             true_airspeed_mps=vt * FT,
             mach=mach,
-            rates_rps=np.array([p, q, r]),
+            rates_rps=(p, q, r),
             alpha_rad=alpha,
-            load_g=np.array([nx, ny, nz]),
+            load_g=(nx, ny, nz),
             time_s=t,
         )

@@ -49,7 +49,7 @@ def hold(state: AircraftState, heading_rad: float, altitude_m: float, speed_mps:
     g = gains
     bank_cmd = _clip(g.bank_per_heading * wrap_angle(heading_rad - state.heading_rad), -g.max_bank_rad, g.max_bank_rad)
     aileron = _clip(g.roll_p * (bank_cmd - state.roll_rad) - g.roll_damping * state.rates_rps[0], -1.0, 1.0)
-    speed = max(float(np.linalg.norm(state.velocity_mps)), 1.0)
+    speed = max(state.speed_mps, 1.0)
     gamma = math.asin(_clip(state.velocity_mps[2] / speed, -1.0, 1.0))
     gamma_cmd = _clip(g.climb_per_altitude * (altitude_m - state.altitude_m), -g.max_climb_rad, g.max_climb_rad)
     load_cmd = 1.0 / max(math.cos(state.roll_rad), 0.2) + g.gamma_p * (gamma_cmd - gamma)
@@ -65,7 +65,8 @@ def pursue(state: AircraftState, aim_point_m: np.ndarray, speed_mps: float,
     within 3 deg of the nose so the jet does not chase tiny errors.
     """
     g = gains
-    x, y, z = state.to_body @ (np.asarray(aim_point_m) - state.position_m)
+    px, py, pz = state.position_m
+    x, y, z = state.to_body((aim_point_m[0] - px, aim_point_m[1] - py, aim_point_m[2] - pz))
     off_nose = math.atan2(math.hypot(y, z), x)
     roll_error = math.atan2(y, -z) * min(off_nose / math.radians(3.0), 1.0)
     aileron = _clip(g.roll_p * roll_error - g.roll_damping * state.rates_rps[0], -1.0, 1.0)

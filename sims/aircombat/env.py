@@ -31,8 +31,8 @@ OWNSHIP, OPPONENT = "ownship", "opponent"
 
 def controls_from_action(a_c: np.ndarray) -> np.ndarray:
     """(4,) a_c in [0, 1] -> (4,) FCS commands (aileron, elevator, rudder in [-1, 1]; throttle in [0, 1])."""
-    a = np.clip(a_c, 0.0, 1.0)
-    return np.array([2 * a[0] - 1, 2 * a[1] - 1, 2 * a[2] - 1, a[3]])
+    a0, a1, a2, a3 = (0.0 if v < 0.0 else 1.0 if v > 1.0 else float(v) for v in a_c)
+    return np.array([2 * a0 - 1, 2 * a1 - 1, 2 * a2 - 1, a3])
 
 
 def action_from_controls(controls: np.ndarray) -> np.ndarray:
@@ -54,8 +54,8 @@ class _Side:
         s, a = self.state, self.arsenal
         return {
             "altitude_m": s.altitude_m, "roll_rad": s.roll_rad, "pitch_rad": s.pitch_rad,
-            "heading_rad": s.heading_rad, "airspeed_mps": s.true_airspeed_mps, "position_m": s.position_m,
-            "velocity_mps": s.velocity_mps, "missiles_left": a.missiles_left,
+            "heading_rad": s.heading_rad, "airspeed_mps": s.true_airspeed_mps, "position_m": np.array(s.position_m),
+            "velocity_mps": np.array(s.velocity_mps), "missiles_left": a.missiles_left,
             "countermeasures_left": a.countermeasures_left, "health": a.health, "locked": a.locked,
             "alive": self.alive,
         }  # fmt: skip
@@ -160,7 +160,7 @@ class AirCombatEnv(gym.Env):
         a_c = np.asarray(a_c, dtype=np.float64)
         if a_c.shape != (4,):
             raise ValueError(f"AirCombatEnv a_c must have shape (4,), got {a_c.shape}")
-        if not np.all(np.isfinite(a_c)):
+        if not math.isfinite(a_c.sum()):
             raise ValueError(f"AirCombatEnv a_c must be finite, got {a_c}")
         option = int(option)
         if not 0 <= option < weapons.NUM_OPTIONS:
@@ -191,11 +191,15 @@ class AirCombatEnv(gym.Env):
             # TART's rule: effective only while the launcher keeps the lock geometry (checked at agent steps)
             rel = self._own_rel if missile.launcher == OWNSHIP else self._opp_rel
             lock = launcher.alive and weapons.lock_geometry(rel, launcher.arsenal.config)
+            # floats, not numpy: this loop runs 6 times per missile per agent step
+            (x0, y0, z0), (x1, y1, z1) = start.position_m, target.state.position_m
+            (u0, v0, w0), (u1, v1, w1) = start.velocity_mps, target.state.velocity_mps
+            held = lock and target.alive
             for k in range(1, substeps + 1):
-                frac = k / substeps
-                position = start.position_m + frac * (target.state.position_m - start.position_m)
-                velocity = start.velocity_mps + frac * (target.state.velocity_mps - start.velocity_mps)
-                if missile.step(self._dt, position, velocity, lock_held=lock and target.alive) != "flying":
+                f = k / substeps
+                position = (x0 + f * (x1 - x0), y0 + f * (y1 - y0), z0 + f * (z1 - z0))
+                velocity = (u0 + f * (u1 - u0), v0 + f * (v1 - v0), w0 + f * (w1 - w0))
+                if missile.step(self._dt, position, velocity, lock_held=held) != "flying":
                     break
             if missile.result == HIT and target.alive:
                 target.alive, target.lost_to = False, "missile"
@@ -222,9 +226,7 @@ class AirCombatEnv(gym.Env):
                 side.alive, side.lost_to = False, cause
                 events.append(f"{side.name} crashed ({cause})")
         if self._own.alive and self._opp.alive:
-            dx, dy, dz = (self._own.state.position_m - self._opp.state.position_m).tolist()
-            gap = math.sqrt(dx * dx + dy * dy + dz * dz)
-            if gap < cfg.collision_m:
+            if math.dist(self._own.state.position_m, self._opp.state.position_m) < cfg.collision_m:
                 for side in (self._own, self._opp):
                     side.alive, side.lost_to = False, "collision"
                 events.append("mid-air collision")

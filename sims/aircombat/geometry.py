@@ -120,6 +120,18 @@ def wrap_angle(angle: float) -> float:
     return (angle + math.pi) % (2 * math.pi) - math.pi
 
 
+def neu_to_body(roll: float, pitch: float, heading: float, vector) -> tuple[float, float, float]:
+    """A NEU vector in body axes (x nose, y right wing, z down): the transpose of `body_to_neu`, in scalars."""
+    cr, sr = math.cos(roll), math.sin(roll)
+    cp, sp = math.cos(pitch), math.sin(pitch)
+    ch, sh = math.cos(heading), math.sin(heading)
+    n, e, d = vector[0], vector[1], -vector[2]
+    x = cp * ch * n + cp * sh * e - sp * d
+    y = (sr * sp * ch - cr * sh) * n + (sr * sp * sh + cr * ch) * e + sr * cp * d
+    z = (cr * sp * ch + sr * sh) * n + (cr * sp * sh - sr * ch) * e + cr * cp * d
+    return x, y, z
+
+
 def nose_vector(roll: float, pitch: float, heading: float) -> tuple[float, float, float]:
     """The body x-axis (nose) in NEU: the first column of `body_to_neu`, which does not depend on roll."""
     cp = math.cos(pitch)

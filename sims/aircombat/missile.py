@@ -13,7 +13,7 @@ time the lock needs to form).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -46,29 +46,46 @@ class MissileConfig:
         return G * self.isp_s * self.mass_flow_kgps  # 7063 N
 
 
-@dataclass
 class Missile:
     """One missile in flight (mutable host state, stepped in place at the FDM rate).
 
-    Position and velocity are NEU metres; `launcher` is "ownship" or "opponent". The attitude is LAG's
-    (theta = flight-path angle, phi = track angle measured clockwise from north).
+    Position and velocity are NEU metres (numpy views via `position_m` / `velocity_mps`; kept as floats
+    inside, since numpy's per-call cost on 3-vectors dominated the env's step with a few missiles in flight).
+    `launcher` is "ownship" or "opponent". The attitude is LAG's (theta = flight-path angle, phi = track
+    angle measured clockwise from north).
     """
 
-    id: int
-    launcher: str
-    position_m: np.ndarray
-    velocity_mps: np.ndarray
-    config: MissileConfig = field(default_factory=MissileConfig)
-    time_s: float = 0.0
-    result: str = FLYING
-    lock_lost_s: float = 0.0
-    opening_s: float = 0.0
-    last_range_m: float = math.inf
+    def __init__(self, id: int, launcher: str, position_m, velocity_mps, config: MissileConfig | None = None):
+        self.id, self.launcher = id, launcher
+        self.config = config or MissileConfig()
+        self._pos = [float(v) for v in position_m]
+        self._vel = [float(v) for v in velocity_mps]
+        self.time_s = 0.0
+        self.result = FLYING
+        self.lock_lost_s = 0.0
+        self.opening_s = 0.0
+        self.last_range_m = math.inf
 
     @classmethod
     def launch(cls, id: int, launcher: str, position_m, velocity_mps, config: MissileConfig) -> Missile:
         """A missile leaving the launcher with its position and velocity (LAG: no launch kick)."""
-        return cls(id, launcher, np.array(position_m, float), np.array(velocity_mps, float), config)
+        return cls(id, launcher, position_m, velocity_mps, config)
+
+    @property
+    def position_m(self) -> np.ndarray:
+        return np.array(self._pos)
+
+    @position_m.setter
+    def position_m(self, value) -> None:
+        self._pos = [float(v) for v in value]
+
+    @property
+    def velocity_mps(self) -> np.ndarray:
+        return np.array(self._vel)
+
+    @velocity_mps.setter
+    def velocity_mps(self, value) -> None:
+        self._vel = [float(v) for v in value]
 
     @property
     def active(self) -> bool:
@@ -76,24 +93,27 @@ class Missile:
 
     @property
     def speed_mps(self) -> float:
-        return float(np.linalg.norm(self.velocity_mps))
+        vx, vy, vz = self._vel
+        return math.sqrt(vx * vx + vy * vy + vz * vz)
 
-    def range_to(self, position_m: np.ndarray) -> float:
-        return float(np.linalg.norm(np.asarray(position_m) - self.position_m))
+    def range_to(self, position_m) -> float:
+        x, y, z = position_m
+        px, py, pz = self._pos
+        return math.sqrt((x - px) ** 2 + (y - py) ** 2 + (z - pz) ** 2)
 
     def step(self, dt: float, target_position_m, target_velocity_mps, lock_held: bool = True) -> str:
         """Advance one FDM step of `dt` s towards the target; returns the (possibly new) result.
 
         `lock_held` says whether the launcher still holds its lock this step (TART's rule).
         """
-        if not self.active:
+        if self.result != FLYING:
             return self.result
         cfg = self.config
         self.lock_lost_s = 0.0 if lock_held else self.lock_lost_s + dt
         if self.lock_lost_s > cfg.lock_break_tolerance_s:
             self.result = MISSED
             return self.result
-        self._integrate(dt, np.asarray(target_position_m, float), np.asarray(target_velocity_mps, float))
+        self._integrate(dt, target_position_m, target_velocity_mps)
         self.time_s += dt
         distance = self.range_to(target_position_m)
         if distance < cfg.kill_radius_m:
@@ -105,36 +125,37 @@ class Missile:
             self.result = MISSED
         return self.result
 
-    def _integrate(self, dt: float, target_pos: np.ndarray, target_vel: np.ndarray) -> None:
+    def _integrate(self, dt: float, target_pos, target_vel) -> None:
         cfg = self.config
-        vn, ve, vu = self.velocity_mps
+        px, py, pz = self._pos
+        vn, ve, vu = self._vel
         speed = max(math.sqrt(vn * vn + ve * ve + vu * vu), 1e-6)
         theta = math.asin(max(-1.0, min(1.0, vu / speed)))  # flight-path angle
         phi = math.atan2(ve, vn)  # track angle
-        # PN on LOS rates (LAG's beta_dot / eps_dot), in an east-north-up-like frame: x north, y east, z up
-        dx, dy, dz = target_pos - self.position_m
-        dvx, dvy, dvz = target_vel - self.velocity_mps
+        # PN on LOS rates (LAG's beta_dot / eps_dot) with x north, y east, z up
+        dx, dy, dz = target_pos[0] - px, target_pos[1] - py, target_pos[2] - pz
+        dvx, dvy, dvz = target_vel[0] - vn, target_vel[1] - ve, target_vel[2] - vu
         rxy2 = max(dx * dx + dy * dy, 1e-6)
         rxy = math.sqrt(rxy2)
         r2 = rxy2 + dz * dz
         beta_dot = (dvy * dx - dvx * dy) / rxy2
         eps_dot = (dvz * rxy2 - dz * (dx * dvx + dy * dvy)) / (r2 * rxy)
         gain = cfg.navigation_gain * max(cfg.life_s - self.time_s, 0.0) / cfg.life_s
-        ny = float(np.clip(gain * speed / G * math.cos(theta) * beta_dot, -cfg.max_g, cfg.max_g))
-        nz = float(np.clip(gain * speed / G * eps_dot + math.cos(theta), -cfg.max_g, cfg.max_g))
-        burning = self.time_s < cfg.burn_s
-        thrust = cfg.thrust_n if burning else 0.0
+        cos_theta = math.cos(theta)
+        ny = max(-cfg.max_g, min(cfg.max_g, gain * speed / G * cos_theta * beta_dot))
+        nz = max(-cfg.max_g, min(cfg.max_g, gain * speed / G * eps_dot + cos_theta))
+        thrust = cfg.thrust_n if self.time_s < cfg.burn_s else 0.0
         mass = cfg.mass_kg - cfg.mass_flow_kgps * min(self.time_s, cfg.burn_s)
-        rho = 1.225 * math.exp(-max(self.position_m[2], 0.0) / 9300.0)  # LAG's exponential atmosphere
-        area = math.pi * (cfg.diameter_m / 2) ** 2
-        drag = 0.5 * cfg.drag_coefficient * area * rho * speed * speed
+        rho = 1.225 * math.exp(-max(pz, 0.0) / 9300.0)  # LAG's exponential atmosphere
+        drag = 0.5 * cfg.drag_coefficient * (math.pi * (cfg.diameter_m / 2) ** 2) * rho * speed * speed
         nx = (thrust - drag) / (mass * G)
         speed_dot = G * (nx - math.sin(theta))
-        phi_dot = G * ny / (speed * max(math.cos(theta), 1e-3))
-        theta_dot = G * (nz - math.cos(theta)) / speed
+        phi_dot = G * ny / (speed * max(cos_theta, 1e-3))
+        theta_dot = G * (nz - cos_theta) / speed
         speed = max(speed + speed_dot * dt, 0.0)
         phi += phi_dot * dt
         theta = max(-math.pi / 2, min(math.pi / 2, theta + theta_dot * dt))
-        self.velocity_mps = speed * np.array([math.cos(theta) * math.cos(phi), math.cos(theta) * math.sin(phi),
-                                              math.sin(theta)])  # fmt: skip
-        self.position_m = self.position_m + self.velocity_mps * dt
+        ct = math.cos(theta)
+        vn, ve, vu = speed * ct * math.cos(phi), speed * ct * math.sin(phi), speed * math.sin(theta)
+        self._vel = [vn, ve, vu]
+        self._pos = [px + vn * dt, py + ve * dt, pz + vu * dt]

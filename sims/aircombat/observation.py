@@ -71,15 +71,17 @@ _CENTER = _LOW + _HALF_WIDTH
 def observe(own: AircraftState, target: AircraftState, rel: Relative, arsenal: Arsenal, target_arsenal: Arsenal,
             threat: Missile | None, own_in_flight: int, time_fraction: float) -> np.ndarray:  # fmt: skip
     """(OBS_DIM,) float32 normalized observation; non-finite inputs become 0 so a crash step stays usable."""
-    to_body = own.to_body
-    u, v, w = to_body @ own.velocity_mps
-    los = to_body @ (target.position_m - own.position_m) / max(rel.range_m, 1e-6)
+    u, v, w = own.to_body(own.velocity_mps)
+    (px, py, pz), (qx, qy, qz) = own.position_m, target.position_m
+    inverse = 1.0 / max(rel.range_m, 1e-6)
+    los = own.to_body(((qx - px) * inverse, (qy - py) * inverse, (qz - pz) * inverse))
     if threat is None:
         threat_range, threat_los = 20_000.0, (0.0, 0.0, 0.0)
     else:
-        offset = threat.position_m - own.position_m
-        threat_range = float(np.linalg.norm(offset))
-        threat_los = to_body @ offset / max(threat_range, 1e-6)
+        mx, my, mz = threat.position_m.tolist()
+        threat_range = math.sqrt((mx - px) ** 2 + (my - py) ** 2 + (mz - pz) ** 2)
+        inverse = 1.0 / max(threat_range, 1e-6)
+        threat_los = own.to_body(((mx - px) * inverse, (my - py) * inverse, (mz - pz) * inverse))
     cfg = arsenal.config
     raw = np.array([
         own.altitude_m, math.sin(own.roll_rad), math.cos(own.roll_rad), math.sin(own.pitch_rad),

@@ -106,8 +106,8 @@ class ScriptedPilot:
         incoming = view.incoming
         if cfg.beam_range_m > 0 and incoming is not None and incoming.range_to(own.position_m) < cfg.beam_range_m:
             # beam: fly perpendicular to the missile's line of sight, which maximizes its LOS rate
-            to_missile = incoming.position_m - own.position_m
-            bearing = math.atan2(to_missile[1], to_missile[0])
+            mx, my, _ = incoming.position_m.tolist()
+            bearing = math.atan2(my - own.position_m[1], mx - own.position_m[0])
             side = 1.0 if wrap_angle(own.heading_rad - bearing) >= 0 else -1.0
             return ap.hold(own, bearing + side * math.pi / 2, own.altitude_m - 300.0, cfg.pursuit_speed_mps)
         if cfg.evade_when_pursued and view.rel.ao > math.pi / 2 and view.rel.range_m < cfg.evade_range_m:
@@ -121,11 +121,10 @@ class ScriptedPilot:
         lead = cfg.lead_time_s
         if cfg.lead_time_max_s > 0:
             lead = min(cfg.lead_time_s + view.rel.range_m / 2000.0, cfg.lead_time_max_s)
-        aim = target.position_m + lead * target.velocity_mps
-        speed = float(np.clip(cfg.pursuit_speed_mps + 0.05 * (view.rel.range_m - 600.0), 150.0, 400.0))
+        aim = tuple(p + lead * v for p, v in zip(target.position_m, target.velocity_mps, strict=True))
+        speed = min(max(cfg.pursuit_speed_mps + 0.05 * (view.rel.range_m - 600.0), 150.0), 400.0)
         return ap.pursue(own, aim, speed)
 
     @staticmethod
     def _away(own: AircraftState, target: AircraftState) -> float:
-        d = own.position_m - target.position_m
-        return math.atan2(d[1], d[0])
+        return math.atan2(own.position_m[1] - target.position_m[1], own.position_m[0] - target.position_m[0])

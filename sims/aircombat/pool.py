@@ -424,12 +424,26 @@ class EnvPool:
         )
 
 
-def make_pool(scenario: Any, num_envs: int, num_workers: int = 0, seed: int = 0, **kw: Any) -> EnvPool:
+def default_num_workers(num_envs: int) -> int:
+    """One worker per core when there are at least two, else in-process (0).
+
+    Measured by benchmarks/aircombat_throughput.py on 2 cores (benchmarks/README.md): 2 workers x 4 envs
+    stepped 1.38x the agent steps/s of one in-process batch of 8, 1 worker 0.87x, 4 workers 1.02x.
+    """
+    import os
+
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    return 0 if cores < 2 else min(cores, num_envs)
+
+
+def make_pool(scenario: Any, num_envs: int, num_workers: int | None = None, seed: int = 0, **kw: Any) -> EnvPool:
     """An `EnvPool` of `AirCombatEnv(scenario=scenario)` ("easy" | "medium" | "hard" | a ScenarioConfig).
 
-    kw go to `EnvPool` (timeout_s, start_timeout_s). Shapes as in `EnvPool`.
+    num_workers None picks `default_num_workers(num_envs)`; kw go to `EnvPool` (timeout_s, start_timeout_s).
+    Shapes as in `EnvPool`.
     """
     # imported here so that importing the pool loads neither jsbsim nor the env
     from sims.aircombat.env import AirCombatEnv
 
-    return EnvPool(functools.partial(AirCombatEnv, scenario=scenario), num_envs, num_workers, seed, **kw)
+    workers = default_num_workers(num_envs) if num_workers is None else num_workers
+    return EnvPool(functools.partial(AirCombatEnv, scenario=scenario), num_envs, workers, seed, **kw)
