@@ -88,7 +88,8 @@ def test_pool_matches_single_envs_and_closes_cleanly(num_workers):
         pooled, actions_d, actions_c = pool_rollout(pool, NUM_STEPS)
     assert len(pooled["episodes"]) >= NUM_ENVS  # episodes of 3-8 steps: every env auto-reset at least once
     assert_same_run(pooled, single_rollout(ToyEnv, SEED, actions_d, actions_c), ("return", "length"))
-    assert not any(episode["jax_imported"] for _, _, episode in pooled["episodes"])
+    if num_workers:  # workers never import JAX (in-process envs live in whatever the parent imported)
+        assert not any(episode["jax_imported"] for _, _, episode in pooled["episodes"])
     assert {episode["pid"] for _, _, episode in pooled["episodes"]} == set(pids or [os.getpid()])
     for pid in pids:  # close() joined (and so reaped) every worker
         with pytest.raises(ProcessLookupError):
