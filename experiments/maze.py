@@ -47,8 +47,9 @@ from experiments.maze_config import (
     resolve,
 )
 from experiments.progress import NonFiniteError, Progress, check_finite
+from tart_jax import baselines, ppo
 from tart_jax import evaluate as evaluation
-from tart_jax import ppo
+from tart_jax.baselines import offpolicy
 
 EXCLUDED_METRICS = ("layout",)  # evaluate's episode fields that are no metric (the mean layout index)
 # first rows of the summary table, in this order (the others follow in evaluate's order)
@@ -71,16 +72,26 @@ class Trainer(NamedTuple):
 
 def build_trainer(config: ExperimentConfig, make_train: Callable = ppo.make_train) -> Trainer:
     """The sharded init / update_chunk on the training layouts and evaluate on "val" and "test" (a resolved
-    config); jitted, compiled on first call."""
+    config); jitted, compiled on first call. The off-policy baselines run `tart_jax.baselines.offpolicy`'s
+    loop and its greedy policy under the same evaluation protocol."""
     env, train_params = maze.make(config.difficulty, split="train")
-    init, update_chunk = make_train(config.train, env, train_params)
     mesh = seeds.SeedMesh(config.seeds, config.num_devices)
-    evaluate, split_params = {}, {}
-    for split in ("val", "test"):
-        _, split_params[split] = maze.make(config.difficulty, split=split)
-        evaluate[split] = mesh.map(
-            evaluation.make_evaluate(config.train, env, split_params[split], config.eval_episodes), num_args=2
+    split_params = {split: maze.make(config.difficulty, split=split)[1] for split in ("val", "test")}
+    if config.algo in baselines.OFF_POLICY_ALGORITHMS:
+        algorithm = baselines.make_algorithm(config.algo, config.train, config.offpolicy, env)
+        init, update_chunk = offpolicy.make_train(
+            algorithm, config.train, config.offpolicy, env, train_params, config.total_steps
         )
+
+        def make_evaluate(split):
+            return offpolicy.make_evaluate(algorithm, env, split_params[split], config.eval_episodes)
+    else:
+        init, update_chunk = make_train(config.train, env, train_params)
+
+        def make_evaluate(split):
+            return evaluation.make_evaluate(config.train, env, split_params[split], config.eval_episodes)
+
+    evaluate = {split: mesh.map(make_evaluate(split), num_args=2) for split in ("val", "test")}
     template = jax.eval_shape(jax.vmap(init), seed_keys(config, 0))
     walls = np.asarray(split_params["test"].walls)
     return Trainer(mesh, mesh.map(init), mesh.map(update_chunk), evaluate, template, walls)

@@ -13,7 +13,10 @@ from pathlib import Path
 from typing import Literal
 
 from experiments import checkpointing, seeds
+from tart_jax.baselines.config import OFF_POLICY_ALGORITHMS, OffPolicyConfig, offpolicy_config_for
 from tart_jax.config import TrainConfig, config_for
+
+Algo = Literal["tart", "tart-no-nce", "tart-no-vq", "hppo", "paddpg", "pdqn", "mpdqn", "hyar"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -22,7 +25,7 @@ class ExperimentConfig:
 
     seeds: int = 5  # independent training runs; seed i uses PRNGKey(seed + i)
     difficulty: Literal["easy", "medium", "hard"] = "easy"  # maze difficulty (paper Sec. IV-A)
-    algo: Literal["tart", "tart-no-nce", "tart-no-vq", "hppo"] = "tart"  # algorithm of Table I (sets train switches)
+    algo: Algo = "tart"  # algorithm of Table I (sets train switches; the last four are off-policy baselines)
     total_steps: int | None = None  # env steps per seed (None: the preset's), rounded up to whole chunks
     preset: Literal["default", "paper", "tiny"] = "default"  # the defaults this config started from
     name: str | None = None  # run directory name under out_dir (None: "<difficulty>-<algo>")
@@ -33,6 +36,8 @@ class ExperimentConfig:
     num_devices: int | None = None  # devices the seeds are spread over (None: min(local devices, seeds))
     seed: int = 0  # base seed
     train: TrainConfig = TrainConfig()  # trainer hyperparameters (the algo rule of the module docstring applies)
+    # the off-policy baselines' hyperparameters (paddpg, pdqn, mpdqn, hyar; the same algo rule applies)
+    offpolicy: OffPolicyConfig = OffPolicyConfig()
 
 
 # Preset -> ExperimentConfig fields and TrainConfig overrides (the rest: the dataclasses' defaults).
@@ -67,6 +72,15 @@ PRESETS: dict[str, dict] = {
             "num_minibatches": 2,
             "warmup_updates": 1,
         },
+        "offpolicy": {
+            "replay_size": 512,
+            "replay_batch": 16,
+            "learning_starts": 64,
+            "gradient_steps": 2,
+            "hidden": 32,
+            "vae_pretrain_steps": 2,
+            "lsc_samples": 64,
+        },  # fmt: skip
     },
 }
 # fields that do not change what a run computes: they may differ between a run and its --resume
@@ -83,12 +97,23 @@ def preset_config(preset: str = "default", **fields) -> ExperimentConfig:
     train = fields.pop("train", {})
     if isinstance(train, TrainConfig):
         train = {f.name: getattr(train, f.name) for f in dataclasses.fields(TrainConfig)}
-    values = {key: value for key, value in spec.items() if key != "train"}
-    return ExperimentConfig(preset=preset, train=TrainConfig(**{**spec["train"], **train}), **{**values, **fields})
+    offpolicy = fields.pop("offpolicy", {})
+    if isinstance(offpolicy, OffPolicyConfig):
+        offpolicy = dataclasses.asdict(offpolicy)
+    values = {key: value for key, value in spec.items() if key not in ("train", "offpolicy")}
+    return ExperimentConfig(
+        preset=preset, train=TrainConfig(**{**spec["train"], **train}),
+        offpolicy=OffPolicyConfig(**{**spec.get("offpolicy", {}), **offpolicy}), **{**values, **fields},
+    )  # fmt: skip
 
 
 def resolve_train(algo: str, train: TrainConfig, preset: str) -> TrainConfig:
-    """The train config `algo` runs: fields equal to the preset's follow config_for(algo); see the docstring."""
+    """The train config `algo` runs: fields equal to the preset's follow config_for(algo); see the docstring.
+
+    The off-policy baselines take H-PPO's train config (no representation): they read only the shared fields
+    (num_envs, rollout_steps, updates_per_chunk, gamma and the torso).
+    """
+    algo = "hppo" if algo in OFF_POLICY_ALGORITHMS else algo
     base, preset_train, algo_train = TrainConfig(), preset_config(preset).train, config_for(algo)
     switches = {f.name for f in dataclasses.fields(TrainConfig) if getattr(algo_train, f.name) != getattr(base, f.name)}
     preset_fields = {
@@ -105,6 +130,24 @@ def resolve_train(algo: str, train: TrainConfig, preset: str) -> TrainConfig:
         return config_for(algo, **{**preset_fields, **user_fields})
     except ValueError as error:
         raise ConfigError(f"train: {error}") from None
+
+
+def resolve_offpolicy(algo: str, offpolicy: OffPolicyConfig, preset: str) -> OffPolicyConfig:
+    """The off-policy config `algo` runs, by the same rule as `resolve_train`: your fields win, then the
+    algorithm's values (`offpolicy_config_for`), then the preset's."""
+    if algo not in OFF_POLICY_ALGORITHMS:
+        return offpolicy
+    fields = [f.name for f in dataclasses.fields(OffPolicyConfig)]
+    base, preset_values, algo_values = OffPolicyConfig(), preset_config(preset).offpolicy, offpolicy_config_for(algo)
+    switches = {name for name in fields if getattr(algo_values, name) != getattr(base, name)}
+    preset_fields = {name: getattr(preset_values, name) for name in fields
+                     if name not in switches and getattr(preset_values, name) != getattr(base, name)}  # fmt: skip
+    user_fields = {name: getattr(offpolicy, name) for name in fields
+                   if getattr(offpolicy, name) != getattr(preset_values, name)}  # fmt: skip
+    try:
+        return offpolicy_config_for(algo, **{**preset_fields, **user_fields})
+    except ValueError as error:
+        raise ConfigError(str(error)) from None
 
 
 def resolve(config: ExperimentConfig) -> ExperimentConfig:
@@ -128,14 +171,20 @@ def resolve(config: ExperimentConfig) -> ExperimentConfig:
     if not 1 <= num_devices <= seeds.available_devices():
         raise ConfigError(f"num_devices must be in [1, {seeds.available_devices()}] (local devices), got {num_devices}")
     train = resolve_train(config.algo, config.train, config.preset)
-    return dataclasses.replace(config, total_steps=total_steps, name=name, num_devices=num_devices, train=train)
+    offpolicy = resolve_offpolicy(config.algo, config.offpolicy, config.preset)
+    if config.algo in OFF_POLICY_ALGORITHMS and offpolicy.replay_size % train.num_envs:
+        raise ConfigError(f"offpolicy.replay_size ({offpolicy.replay_size}) must be a multiple of train.num_envs "
+                          f"({train.num_envs})")  # fmt: skip
+    return dataclasses.replace(config, total_steps=total_steps, name=name, num_devices=num_devices, train=train,
+                               offpolicy=offpolicy)  # fmt: skip
 
 
 def flat_config(config: ExperimentConfig) -> dict:
     """{"seeds": 5, ..., "train.num_envs": 64, ...} as JSON would store it."""
     values = json.loads(json.dumps(dataclasses.asdict(config)))
-    train = values.pop("train")
-    return values | {f"train.{key}": value for key, value in train.items()}
+    for section in ("train", "offpolicy"):
+        values |= {f"{section}.{key}": value for key, value in values.pop(section).items()}
+    return values
 
 
 def check_run_dir(config: ExperimentConfig, run_dir: Path) -> None:
@@ -145,8 +194,8 @@ def check_run_dir(config: ExperimentConfig, run_dir: Path) -> None:
         raise ConfigError(f"{run_dir} already holds checkpoints: pass --resume to continue it or --name for a new run")
     if has_checkpoints and (run_dir / "config.json").exists():
         saved = json.loads((run_dir / "config.json").read_text())
-        saved_train = saved.pop("train", {})
-        saved |= {f"train.{key}": value for key, value in saved_train.items()}
+        for section in ("train", "offpolicy"):
+            saved |= {f"{section}.{key}": value for key, value in saved.pop(section, {}).items()}
         requested = flat_config(config)
         differing = [
             f"{key}: saved {saved.get(key)!r}, requested {requested.get(key)!r}"

@@ -23,13 +23,30 @@ from tart_jax.config import TrainConfig
 def make_evaluate(config: TrainConfig, env, env_params, num_envs: int, deterministic: bool = True):
     """evaluate(params, key) -> {"episode": {metric: (num_envs,)}, "code_counts": (M,), "option_counts": (A,),
     "visits": (L, H, W) int32 (maze only)}; see the module docstring."""
+    agent = ppo.make_agent(config, env)
+
+    def policy(params, obs, z_past, episode_start, key):
+        decision = tart.act(agent, params, obs, z_past, episode_start, key, deterministic)
+        code = decision["code_index"] if config.use_vq else None
+        return decision["option"], jnp.tanh(decision["pre_tanh"]), code, decision["z_window"][:, 1:]
+
+    carry = jnp.zeros((num_envs, config.history_len - 1, config.state_dim))
+    return make_policy_evaluate(policy, carry, env, env_params, num_envs, config.num_codes if config.use_vq else 0)
+
+
+def make_policy_evaluate(policy, policy_carry, env, env_params, num_envs: int, num_codes: int = 0):
+    """The evaluation protocol for any policy: evaluate(params, key) -> the dict of `make_evaluate`.
+
+    policy(params, obs (B, ...), carry, episode_start (B,) bool, key) -> (option (B,), a_c (B, C),
+    code_index (B,) or None, carry): `carry` is the policy's own memory across steps (TART: the last K - 1
+    states; stateless policies pass through whatever `policy_carry` holds). Code counts are kept when
+    num_codes > 0.
+    """
     if num_envs < 1:
         raise ValueError(f"num_envs must be >= 1, got {num_envs}")
-    agent = ppo.make_agent(config, env)
     horizon = int(env_params.horizon)
     reset = jax.vmap(env.reset, (0, None))
     step = jax.vmap(env.step, (0, 0, 0, None))
-    k = config.history_len
 
     def evaluate(params, key: jax.Array) -> dict:
         reset_key, key = jax.random.split(key)
@@ -42,41 +59,36 @@ def make_evaluate(config: TrainConfig, env, env_params, num_envs: int, determini
         has_cells = hasattr(env_state, "agent_pos") and hasattr(env_state, "layout")
 
         def body(carry, step_key):
-            obs, env_state, z_past, episode_start, finished, recorded, counts = carry
+            obs, env_state, memory, episode_start, finished, recorded, counts = carry
             act_key, env_key = jax.random.split(step_key)
-            decision = tart.act(agent, params, obs, z_past, episode_start, act_key, deterministic)
+            option, continuous, code, memory = policy(params, obs, memory, episode_start, act_key)
             active = ~finished
             counts = dict(counts)
             counts["option_counts"] = counts["option_counts"] + jnp.sum(
-                jax.nn.one_hot(decision["option"], env.num_actions) * active[:, None], axis=0
+                jax.nn.one_hot(option, env.num_actions) * active[:, None], axis=0
             )
-            if config.use_vq:
+            if num_codes:
                 counts["code_counts"] = counts["code_counts"] + jnp.sum(
-                    jax.nn.one_hot(decision["code_index"], config.num_codes) * active[:, None], axis=0
+                    jax.nn.one_hot(code, num_codes) * active[:, None], axis=0
                 )
             if has_cells:
                 pos, seen = env_state.agent_pos, active.astype(jnp.int32)
                 counts["visits"] = counts["visits"].at[env_state.layout, pos[:, 0], pos[:, 1]].add(seen)
-            action = (decision["option"], jnp.tanh(decision["pre_tanh"]))
             obs, env_state, _, terminated, truncated, info = step(
-                jax.random.split(env_key, num_envs), env_state, action, env_params
+                jax.random.split(env_key, num_envs), env_state, (option, continuous), env_params
             )
             done = terminated | truncated
             first_end = done & active
             recorded = {name: jnp.where(first_end, info[name], recorded[name]) for name in metric_names}
-            carry = (obs, env_state, decision["z_window"][:, 1:], done, finished | done, recorded, counts)
-            return carry, None
+            return (obs, env_state, memory, done, finished | done, recorded, counts), None
 
         recorded = {name: jnp.zeros(num_envs, info_shape[name].dtype) for name in metric_names}
         counts = {"option_counts": jnp.zeros(env.num_actions)}
-        if config.use_vq:
-            counts["code_counts"] = jnp.zeros(config.num_codes)
+        if num_codes:
+            counts["code_counts"] = jnp.zeros(num_codes)
         if has_cells:
             counts["visits"] = jnp.zeros(env_params.walls.shape, jnp.int32)
-        carry = (
-            obs, env_state, jnp.zeros((num_envs, k - 1, config.state_dim)), jnp.ones(num_envs, bool),
-            jnp.zeros(num_envs, bool), recorded, counts,
-        )  # fmt: skip
+        carry = (obs, env_state, policy_carry, jnp.ones(num_envs, bool), jnp.zeros(num_envs, bool), recorded, counts)
         carry, _ = jax.lax.scan(body, carry, jax.random.split(key, horizon))
         _, _, _, _, finished, recorded, counts = carry
         return {"episode": recorded, "finished": finished, **counts}

@@ -1,0 +1,144 @@
+"""The off-policy loop every baseline runs (PADDPG, P-DQN, MP-DQN, HyAR): pure, jittable, vmappable over seeds.
+
+`make_train(algorithm, train_config, config, env, env_params, total_steps)` returns the same pair as the
+on-policy trainer, `init(key) -> OffPolicyState` and `update_chunk(state) -> (state, metrics)`, so the
+experiment drives both alike. One update = `rollout_steps` vectorized steps of `num_envs` envs (acting with
+the algorithm's exploration, every transition added to the replay with the episode's last observation as
+next_obs where it ended), then `gradient_steps` calls of `algorithm.update` once `learning_starts` env steps
+are in the replay; `updates_per_chunk` updates per `lax.scan`. Exploration progress = env steps /
+(exploration_fraction * total_steps) (see baselines/config.py on converting the papers' episode schedules).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from tart_jax import evaluate as evaluation
+from tart_jax.baselines import replay
+from tart_jax.baselines.common import Algorithm, Transition
+from tart_jax.baselines.config import OffPolicyConfig
+from tart_jax.config import TrainConfig
+
+
+@struct.dataclass
+class OffPolicyState:
+    """Everything one seed's off-policy run carries between updates."""
+
+    params: object  # the algorithm's state pytree (params, targets, optimizer states, counters); `params` so the
+    # experiment's checkpoint / evaluation code reads it like the on-policy RunnerState's
+    buffer: replay.ReplayBuffer
+    env_state: object  # (num_envs, ...)
+    obs: object  # (num_envs, ...)
+    key: jax.Array
+    env_steps: jax.Array  # int32: env steps taken by this seed
+    updates: jax.Array  # int32: loop updates done
+    episode_return: jax.Array  # (num_envs,) running return of each env's current episode
+
+
+def make_train(algorithm: Algorithm, train_config: TrainConfig, config: OffPolicyConfig, env, env_params,
+               total_steps: int):  # fmt: skip
+    """(init, update_chunk) of `algorithm` on `env`; see the module docstring. Shapes per seed."""
+    config.validate()
+    num_envs, rollout_steps = train_config.num_envs, train_config.rollout_steps
+    if config.replay_size % num_envs:
+        raise ValueError(f"offpolicy.replay_size ({config.replay_size}) must be a multiple of num_envs ({num_envs})")
+    if total_steps < 1:
+        raise ValueError(f"total_steps must be >= 1, got {total_steps}")
+    exploration_steps = max(config.exploration_fraction * total_steps, 1.0)
+    reset = jax.vmap(env.reset, (0, None))
+    step = jax.vmap(env.step, (0, 0, 0, None))
+
+    def init(key: jax.Array) -> OffPolicyState:
+        agent_key, env_key, key = jax.random.split(key, 3)
+        obs, env_state = reset(jax.random.split(env_key, num_envs), env_params)
+        one_obs = jax.tree.map(lambda x: x[0], obs)
+        agent = algorithm.init(agent_key, one_obs)
+        example = Transition(
+            obs=one_obs, option=jnp.int32(0), continuous=jnp.zeros(env_continuous_dim(env), jnp.float32),
+            record=jnp.zeros(algorithm.record_dim, jnp.float32), reward=jnp.float32(0.0), next_obs=one_obs,
+            terminated=jnp.float32(0.0),
+        )  # fmt: skip
+        buffer = replay.init(example, config.replay_size)
+        return OffPolicyState(agent, buffer, env_state, obs, key, jnp.int32(0), jnp.int32(0),
+                              jnp.zeros(num_envs, jnp.float32))  # fmt: skip
+
+    def env_step(state: OffPolicyState, _):
+        act_key, step_key, key = jax.random.split(state.key, 3)
+        progress = state.env_steps / exploration_steps
+        decision = algorithm.act(state.params, state.obs, act_key, progress)
+        obs, env_state, reward, terminated, truncated, info = step(
+            jax.random.split(step_key, num_envs), state.env_state, (decision.option, decision.continuous), env_params
+        )
+        transition = Transition(
+            obs=state.obs, option=decision.option, continuous=decision.continuous, record=decision.record,
+            reward=reward.astype(jnp.float32), next_obs=info["final_obs"], terminated=terminated.astype(jnp.float32),
+        )  # fmt: skip
+        done = terminated | truncated
+        returns = state.episode_return + reward
+        stats = {
+            "ended": done,
+            "episode_return": returns,
+            "success": info["success"] if "success" in info else jnp.zeros(num_envs),
+            "option": decision.option,
+        }
+        state = state.replace(
+            buffer=replay.add(state.buffer, transition), env_state=env_state, obs=obs, key=key,
+            env_steps=state.env_steps + num_envs, episode_return=jnp.where(done, 0.0, returns),
+        )  # fmt: skip
+        return state, stats
+
+    def learn(state: OffPolicyState):
+        def body(carry, key):
+            agent, _ = carry
+            agent, metrics = algorithm.update(agent, state.buffer, key)
+            return (agent, metrics), None
+
+        keys = jax.random.split(jax.random.fold_in(state.key, 1), config.gradient_steps)
+        _, metric_shape = jax.eval_shape(algorithm.update, state.params, state.buffer, keys[0])
+        zeros = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), metric_shape)
+
+        def run(agent):
+            (agent, metrics), _ = jax.lax.scan(body, (agent, zeros), keys)
+            return agent, metrics
+
+        ready = state.env_steps >= config.learning_starts
+        agent, metrics = jax.lax.cond(ready, run, lambda agent: (agent, zeros), state.params)
+        return state.replace(params=agent, key=jax.random.fold_in(state.key, 2)), metrics | {"learning": ready * 1.0}
+
+    def update(state: OffPolicyState, _):
+        state, stats = jax.lax.scan(env_step, state, None, rollout_steps)
+        state, metrics = learn(state)
+        ended = stats["ended"].astype(jnp.float32)
+        episodes = jnp.maximum(ended.sum(), 1.0)
+        metrics = dict(metrics) | {
+            "episodes": ended.sum(),
+            "success_rate": (stats["success"] * ended).sum() / episodes,
+            "episode_return": (stats["episode_return"] * ended).sum() / episodes,
+            "option_rate": jnp.mean(stats["option"] != 0),
+            "exploration_progress": jnp.minimum(state.env_steps / exploration_steps, 1.0),
+        }
+        return state.replace(updates=state.updates + 1), metrics
+
+    def update_chunk(state: OffPolicyState):
+        """`updates_per_chunk` updates; metrics stacked (updates_per_chunk,)."""
+        return jax.lax.scan(update, state, None, train_config.updates_per_chunk)
+
+    return init, update_chunk
+
+
+def env_continuous_dim(env) -> int:
+    """C, the width of a_c (the maze's and the probes' heading: 2)."""
+    return int(getattr(env, "continuous_dim", 2))
+
+
+def make_evaluate(algorithm: Algorithm, env, env_params, num_envs: int):
+    """The shared evaluation protocol (`tart_jax.evaluate`) with the algorithm's greedy policy:
+    evaluate(agent_state, key) -> {"episode": {metric: (num_envs,)}, "option_counts", "visits" (maze)}."""
+
+    def policy(agent, obs, memory, episode_start, key):
+        option, continuous = algorithm.greedy(agent, obs)
+        return option, continuous, None, memory
+
+    return evaluation.make_policy_evaluate(policy, jnp.zeros((num_envs, 0)), env, env_params, num_envs)
