@@ -22,6 +22,8 @@ a_d uniform returns 1.0 if a_c is conditioned on a_d and at most 1/3 if it is no
 the vector and pays v(c, d1) * closeness(a_c, h_{d1}) (its a_d is unused). Optimal return 1.0. target_option
 is a permutation, so at the optimum d1 is uniform: a step-2 a_c that ignores the observation gets <= 1/3.
 
+`make_two_step_probe(show_context=True)` keeps c visible at step 2 (a Markov observation; see its docstring).
+
 `make_masked_bandit`: option 2 is masked in context 2; a masked choice is executed as NoOp (as in the maze)
 and counted in info["invalid_options"]. target_option[2] = 1, so a masked choice never pays (decoy_value 0).
 """
@@ -61,6 +63,8 @@ class ProbeParams:
     decoy_value: float = 0.0  # reward scale of a non-target option (1: every option pays at its own heading)
     heading_tolerance: float = 0.5  # tol of the closeness max(0, 1 - |a_c - h|^2 / tol)
     horizon: int = 1  # steps before truncation (the bandit terminates at step 1, the two-step probe at 2)
+    # keep c visible after step 1 (TwoStepProbe's Markov variant, for learners that bootstrap one step)
+    show_context: bool = struct.field(pytree_node=False, default=False)
 
 
 @struct.dataclass
@@ -111,7 +115,7 @@ class ProbeEnv(Environment):
 
     def _observe(self, state: ProbeState, params: ProbeParams) -> dict:
         """The vector of `VECTOR_FEATURES`; the local grid repeats its one-hots as rows 0-2 of each channel."""
-        context = jax.nn.one_hot(state.context, NUM_CONTEXTS) * (state.time == 0)
+        context = jax.nn.one_hot(state.context, NUM_CONTEXTS) * ((state.time == 0) | params.show_context)
         previous = jax.nn.one_hot(state.previous_option, NUM_OPTIONS)  # -1: all zeros
         rows = jnp.zeros((2, self.obs_size), jnp.float32).at[:, :NUM_OPTIONS].set(jnp.stack([context, previous]))
         return {
@@ -174,8 +178,9 @@ class TwoStepProbe(ProbeEnv):
         return self._finish(state, reward, second, invalid, previous, params)  # no mask at step 2
 
 
-def make_params(horizon: int, decoy_value: float = 0.0, masked: bool = False) -> ProbeParams:
-    """The default targets; `masked` makes option 2 unavailable in context 2."""
+def make_params(horizon: int, decoy_value: float = 0.0, masked: bool = False, show_context: bool = False
+                ) -> ProbeParams:  # fmt: skip
+    """The default targets; `masked` makes option 2 unavailable in context 2; `show_context` keeps c visible."""
     if horizon < 1:
         raise ValueError(f"horizon must be >= 1, got {horizon}")
     available = np.ones((NUM_CONTEXTS, NUM_OPTIONS), bool)
@@ -187,6 +192,7 @@ def make_params(horizon: int, decoy_value: float = 0.0, masked: bool = False) ->
         option_available=jnp.asarray(available),
         decoy_value=decoy_value,
         horizon=horizon,
+        show_context=show_context,
     )
 
 
@@ -200,6 +206,13 @@ def make_masked_bandit() -> tuple[HybridBandit, ProbeParams]:
     return make_hybrid_bandit(masked=True)
 
 
-def make_two_step_probe(decoy_value: float = 0.0, horizon: int = 2) -> tuple[TwoStepProbe, ProbeParams]:
-    """(env, params) of the two-step probe; horizon = 1 truncates every episode after step 1."""
-    return TwoStepProbe(), make_params(horizon, decoy_value)
+def make_two_step_probe(decoy_value: float = 0.0, horizon: int = 2, show_context: bool = False
+                        ) -> tuple[TwoStepProbe, ProbeParams]:  # fmt: skip
+    """(env, params) of the two-step probe; horizon = 1 truncates every episode after step 1.
+
+    show_context=True keeps c in the step-2 observation: the Markov variant. Without it, step 2 hides c, so a
+    learner that bootstraps one step (Q(s1, d1) <- gamma max Q(s2)) sees the same target for every context
+    and cannot learn the step-1 choice (the off-policy baselines: P-DQN, MP-DQN, PADDPG, HyAR); returns over
+    the whole episode (PPO's GAE) can. The step-2 a_c must still depend on the step-1 a_d in both variants.
+    """
+    return TwoStepProbe(), make_params(horizon, decoy_value, show_context=show_context)

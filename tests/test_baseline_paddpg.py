@@ -241,13 +241,22 @@ def test_learn_steps_critic_then_actor_on_the_new_critic_then_soft_targets_vmapp
 # 8000 env steps leave no room for the 5 % exploration phase (400 steps, over before learning starts at 256) or
 # the helper's 4 learning steps per 64 env steps; the reference takes one learning step per env step.
 LEARNING = {"gradient_steps": 16, "exploration_fraction": 0.3}
-# No two-step-probe test: its step-2 observation hides the context that decides the step-2 reward, so PADDPG's
-# one-step target r + gamma Q'(s2, mu'(s2)) is the same for every context at step 1 and cannot prefer the
-# context's option (greedy return ~1/3 at 8k-32k steps; PPO's GAE returns carry the reward back instead).
+# The two-step probe in its Markov variant (show_context=True): with c hidden at step 2, PADDPG's one-step
+# target r + gamma Q'(s2, mu'(s2)) is the same for every context at step 1 and cannot prefer the context's
+# option (greedy return ~1/3 at 8k-32k steps; PPO's GAE returns carry the reward back instead).
 
 
 @pytest.mark.timeout(300)
 def test_solves_the_hybrid_bandit():
-    env, env_params = probes.make_hybrid_bandit()
+    # the tied bandit of the TART tests: every option pays at its own heading, so an a_c that ignored a_d
+    # would be capped at 1/3
+    env, env_params = probes.make_hybrid_bandit(decoy_value=1.0)
     result = train_and_evaluate("paddpg", env, env_params, total_steps=8000, seed=0, offpolicy_overrides=LEARNING)
     assert result["mean_return"] >= 0.8, result["mean_return"]  # random: 0.043
+
+
+@pytest.mark.timeout(300)
+def test_solves_the_two_step_probe_whose_a_c_depends_on_the_earlier_a_d():
+    env, env_params = probes.make_two_step_probe(show_context=True)
+    result = train_and_evaluate("paddpg", env, env_params, total_steps=16000, seed=0, offpolicy_overrides=LEARNING)
+    assert result["mean_return"] >= 0.8, result["mean_return"]  # a step-2 a_c ignoring d1: <= 1/3

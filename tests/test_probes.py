@@ -118,6 +118,10 @@ def test_two_step_exact_rewards_memory_in_the_observation_and_truncation():
     _, short = probes.make_two_step_probe(horizon=1)
     _, _, reward, terminated, truncated, info = one_step(env, short, 0, 2, HEADING[2])
     assert bool(truncated) and not bool(terminated) and not bool(info["success"]) and float(reward) == 0.0
+    _, markov = probes.make_two_step_probe(show_context=True)
+    obs, state, *_ = one_step(env, markov, 0, 2, [1.0, 1.0])
+    np.testing.assert_array_equal(obs["vector"], [1, 0, 0, 0, 0, 1, 0.5])  # the Markov variant keeps c = 0 shown
+    assert float(env.step_env(jax.random.key(2), state, (0, jnp.asarray(HEADING[2])), markov)[2]) == 1.0
 
 
 @pytest.mark.parametrize("name", ["bandit", "two_step"])
