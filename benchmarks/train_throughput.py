@@ -13,6 +13,9 @@
    then jit(stack), jit(prepare_data), jit(optimize), jit(finish_update), at each of --loop-envs (TART).
 4. Compile time (first call minus the median steady call) and peak memory: ru_maxrss growth over compile and
    run, the VmHWM growth of the steady calls alone, and the device's peak_bytes_in_use where it reports one.
+5. Every algorithm of Table I (TART, H-PPO, PADDPG, P-DQN, MP-DQN, HyAR) at --algorithm-envs envs, same env and
+   T: env-steps/s and gradient-steps/s of jit(update_chunk) (PPO: epochs x minibatches per update; off-policy:
+   `gradient_steps` per update, learning from the first update; HyAR past its VAE warm-up).
 
 Every (algo, num_envs) measurement runs in a fresh process (clean memory peaks, no shared compile state), TART
 and H-PPO one after the other per size; figure 2 runs in the TART process of the smallest --loop-envs, which
@@ -33,6 +36,7 @@ if "XLA_FLAGS" not in os.environ:
 
 import argparse
 import dataclasses
+import functools
 import json
 import pathlib
 import resource
@@ -46,10 +50,12 @@ import optax
 from maze_throughput import machine_info, proc_status_kib, reset_peak_rss, run_json, write_json
 
 import envs_jax.maze as maze
-from tart_jax import ppo
+from tart_jax import baselines, ppo
+from tart_jax.baselines import offpolicy
 from tart_jax.config import TrainConfig, config_for
 
 ROOT = pathlib.Path(__file__).resolve().parent
+ALGORITHMS = ("tart", "hppo", "paddpg", "pdqn", "mpdqn", "hyar")
 TARGETS = {"tart_over_hppo": 0.7, "fused_over_separate": 1.5, "device_over_host": 1.0, "device_over_host_16": 3.0}
 FORWARDED = ("difficulty", "rollout_steps", "envs_per_minibatch", "chunk_env_steps", "reps", "fused_steps")
 
@@ -66,13 +72,16 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--chunk-env-steps", type=int, default=16384, help="updates_per_chunk ~ this / (B T)")
     parser.add_argument("--reps", type=int, default=3, help="timed calls after the warm-up call")
     parser.add_argument("--fused-steps", type=int, default=20, help="optimizer steps per timed call, figure 2")
+    parser.add_argument("--algorithm-envs", type=int, default=64, help="figure 5: envs of every algorithm")
+    parser.add_argument("--algorithms", nargs="*", default=list(ALGORITHMS), help="figure 5 algorithms")
     parser.add_argument("--out", default=str(ROOT / "results" / "train_throughput.json"))
-    # internal: one (algo, num_envs) in a fresh process; FIGURES is "device", "device+host" or "device+host+fused"
+    # internal: one (algo, num_envs) in a fresh process; FIGURES is "device", "device+host", "device+host+fused"
+    # or "algorithm" (figure 5)
     parser.add_argument("--child", nargs=3, metavar=("ALGO", "NUM_ENVS", "FIGURES"), help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.quick:
         args.train_envs, args.loop_envs, args.rollout_steps, args.chunk_env_steps = [16], [16], 8, 128
-        args.reps, args.fused_steps = 2, 3
+        args.reps, args.fused_steps, args.algorithm_envs = 2, 3, 16
     return args
 
 
@@ -191,6 +200,32 @@ def bench_child(algo: str, num_envs: int, figures: str, args: argparse.Namespace
     return result
 
 
+def bench_algorithm(algo: str, num_envs: int, args: argparse.Namespace) -> dict:
+    """Figure 5 for one algorithm in this (fresh) process: env-steps/s and gradient-steps/s of update_chunk."""
+    config = train_config("hppo" if algo in baselines.OFF_POLICY_ALGORITHMS else algo, num_envs, args)
+    env, env_params = maze.make(args.difficulty)
+    if algo in baselines.OFF_POLICY_ALGORITHMS:
+        # learn from the first update; HyAR's VAE warm-up (8 steps here) passes inside the warm-up call
+        off = baselines.offpolicy_config_for(algo, learning_starts=0, vae_pretrain_steps=8)
+        algorithm = baselines.make_algorithm(algo, config, off, env)
+        init, update_chunk = offpolicy.make_train(algorithm, config, off, env, env_params, total_steps=10**7)
+        gradient_steps = off.gradient_steps * config.updates_per_chunk
+        settings = dataclasses.asdict(off)
+    else:
+        init, update_chunk = ppo.make_train(config, env, env_params)
+        gradient_steps = config.num_epochs * config.num_minibatches * config.updates_per_chunk
+        settings = {}
+    state = jax.jit(init)(jax.random.key(0))
+    first, seconds, _ = time_calls(jax.jit(update_chunk), state, args.reps)
+    env_steps = config.num_envs * config.rollout_steps * config.updates_per_chunk
+    return {
+        "algo": algo, "config": dataclasses.asdict(config), "offpolicy": settings,
+        "env_steps": rate_summary(first, seconds, env_steps, "env_steps"),
+        "gradient_steps": rate_summary(first, seconds, gradient_steps, "gradient_steps"),
+        "gradient_steps_per_update": gradient_steps // config.updates_per_chunk,
+    }  # fmt: skip
+
+
 def make_optimizer_step(loss_fn, optimizer: optax.GradientTransformation):
     """jit((params, opt_state, batch, key) -> (params, opt_state, loss)): grad, optimizer.update, apply_updates."""
 
@@ -236,10 +271,24 @@ def bench_fused(parts: ppo.TrainerParts, config: TrainConfig, runner, rollout, p
     return result
 
 
+def forward(args: argparse.Namespace) -> list[str]:
+    """The flags a child process needs to measure what this run measures."""
+    return [f"--{name.replace('_', '-')}={getattr(args, name)}" for name in FORWARDED]
+
+
+def print_algorithms(algorithms: dict, num_envs: int) -> None:
+    """Figure 5's table."""
+    print(f"\n5. every algorithm at {num_envs} envs: env-steps/s and gradient-steps/s of update_chunk, median")
+    print(f"{'algo':>7} {'env-steps/s':>12} {'gradient-steps/s':>17} {'grad steps / update':>20} {'compile s':>9}")
+    for algo, r in algorithms.items():
+        env_rate, grad_rate = r["env_steps"]["env_steps_per_s"], r["gradient_steps"]["gradient_steps_per_s"]
+        print(f"{algo:>7} {env_rate:>12.3g} {grad_rate:>17.3g} {r['gradient_steps_per_update']:>20} "
+              f"{r['env_steps']['compile_s']:>9.1f}")  # fmt: skip
+
+
 def child(algo: str, num_envs: int, figures: str, args: argparse.Namespace) -> dict:
     """bench_child in a fresh process (same flags), so memory peaks and compile caches are its own."""
-    forwarded = [f"--{name.replace('_', '-')}={getattr(args, name)}" for name in FORWARDED]
-    result = run_json([sys.executable, __file__, *forwarded, "--child", algo, str(num_envs), figures])
+    result = run_json([sys.executable, __file__, *forward(args), "--child", algo, str(num_envs), figures])
     line = f"{algo} {num_envs} envs: {result['device']['env_steps_per_s']:.3g} env-steps/s on device"
     print(line + (f", {result['host']['env_steps_per_s']:.3g} host loop" if "host" in result else ""), flush=True)
     return result
@@ -303,7 +352,8 @@ def main() -> None:
     args = parse_args()
     if args.child:
         algo, num_envs, figures = args.child
-        print(json.dumps(bench_child(algo, int(num_envs), figures, args)))
+        bench = bench_algorithm if figures == "algorithm" else functools.partial(bench_child, figures=figures)
+        print(json.dumps(bench(algo, int(num_envs), args=args)))
         return
     machine = machine_info()
     if "force_host_platform_device_count" in machine["xla_flags"]:
@@ -320,10 +370,13 @@ def main() -> None:
         if num_envs in args.loop_envs:
             loops[num_envs] = results["tart"]
     fused = loops[min(args.loop_envs)].pop("fused_update")
+    algorithms = {algo: run_json([sys.executable, __file__, *forward(args), "--child", algo,
+                                  str(args.algorithm_envs), "algorithm"]) for algo in args.algorithms}  # fmt: skip
     summary = summarize(train, loops, fused)
     print_report(machine, train, loops, fused, summary)
+    print_algorithms(algorithms, args.algorithm_envs)
     settings = {k: v for k, v in vars(args).items() if k not in ("out", "child")}
-    results = {"train": train, "host_loop": loops, "fused_update": fused, "summary": summary}
+    results = {"train": train, "host_loop": loops, "fused_update": fused, "algorithms": algorithms, "summary": summary}
     write_json(pathlib.Path(args.out), {"machine": machine, "settings": settings, "results": results})
     print(f"wall time {time.perf_counter() - start:.0f} s; wrote {args.out}")
 
