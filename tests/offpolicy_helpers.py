@@ -10,7 +10,10 @@ from tart_jax.config import config_for
 
 # tiny networks: the tests check the algorithms, not the torso's capacity
 TINY_TRAIN = {"num_envs": 16, "rollout_steps": 4, "updates_per_chunk": 25, "channels": 4, "state_dim": 32}
-TINY_OFFPOLICY = {"hidden": 64, "replay_size": 4096, "learning_starts": 256, "gradient_steps": 4}
+# probe budgets are 8k-16k env steps: explore over 30 % of them (5 % would end before learning starts) and take
+# 16 learning steps per 64 env steps (the references take one per env step)
+TINY_OFFPOLICY = {"hidden": 64, "replay_size": 4096, "learning_starts": 256, "gradient_steps": 16,
+                  "exploration_fraction": 0.3}  # fmt: skip
 
 
 def train_and_evaluate(algo, env, env_params, total_steps, seed=0, train_overrides=None, offpolicy_overrides=None,

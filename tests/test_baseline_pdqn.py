@@ -279,6 +279,16 @@ def test_update_routing_targets_and_determinism():
 @pytest.mark.timeout(180)
 @pytest.mark.parametrize("algo", ["pdqn", "mpdqn"])
 def test_solves_hybrid_bandit(algo):
-    env, env_params = probes.make_hybrid_bandit()
-    result = train_and_evaluate(algo, env, env_params, total_steps=16_000, seed=0)
+    # the tied bandit of the TART tests: an a_c ignoring a_d would be capped at 1/3
+    env, env_params = probes.make_hybrid_bandit(decoy_value=1.0)
+    result = train_and_evaluate(algo, env, env_params, total_steps=8000, seed=0)
     assert result["mean_return"] >= 0.8, result["mean_return"]  # random: 0.043, optimal: 1.0
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize("algo", ["pdqn", "mpdqn"])
+def test_solves_the_markov_two_step_probe(algo):
+    # show_context=True: with c hidden at step 2 a one-step target is the same for every context (~1/3 reached)
+    env, env_params = probes.make_two_step_probe(show_context=True)
+    result = train_and_evaluate(algo, env, env_params, total_steps=16_000, seed=0)
+    assert result["mean_return"] >= 0.8, result["mean_return"]  # a step-2 a_c ignoring d1: <= 1/3
