@@ -27,7 +27,9 @@ class OffPolicyConfig:
     # transition (obs and next obs) is ~2 KB, so 16k rows are ~34 MB per seed, in memory and in each checkpoint
     replay_batch: int = 128  # transitions per learning step (P-DQN, HyAR's TD3: 128; PADDPG: 32)
     learning_starts: int = 1024  # env steps per seed before the first learning step (P-DQN: 500, HyAR: 128)
-    gradient_steps: int = 8  # learning steps per loop update (our choice: one per 4 x 64 env steps at the defaults)
+    gradient_steps: int = 64  # learning steps per loop update: one per 32 env steps at 64 envs x 32 steps (our
+    # choice for the maze budget; the references take one per env step of a single env, which at 200k env steps
+    # per seed on a 2-core CPU would take hours; P-DQN solved Easy at seed 0 with 64: README)
     exploration_fraction: float = 0.05  # exploration anneals over this share of the env steps (module docstring)
     # --- networks (the torso is TrainConfig's; these are the heads behind it)
     hidden: int = 256  # width of actor / critic / VAE layers (HyAR: 256; P-DQN: 128-256)
