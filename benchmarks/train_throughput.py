@@ -74,6 +74,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--fused-steps", type=int, default=20, help="optimizer steps per timed call, figure 2")
     parser.add_argument("--algorithm-envs", type=int, default=64, help="figure 5: envs of every algorithm")
     parser.add_argument("--algorithms", nargs="*", default=list(ALGORITHMS), help="figure 5 algorithms")
+    parser.add_argument("--algorithms-only", action="store_true", help="figure 5 alone (JSON: *_algorithms.json)")
     parser.add_argument("--out", default=str(ROOT / "results" / "train_throughput.json"))
     # internal: one (algo, num_envs) in a fresh process; FIGURES is "device", "device+host", "device+host+fused"
     # or "algorithm" (figure 5)
@@ -356,6 +357,16 @@ def main() -> None:
         print(json.dumps(bench(algo, int(num_envs), args=args)))
         return
     machine = machine_info()
+    if args.algorithms_only:
+        algorithms = {algo: run_json([sys.executable, __file__, *forward(args), "--child", algo,
+                                      str(args.algorithm_envs), "algorithm"]) for algo in args.algorithms}  # fmt: skip
+        print_algorithms(algorithms, args.algorithm_envs)
+        settings = {k: v for k, v in vars(args).items() if k not in ("out", "child")}
+        out = pathlib.Path(args.out)
+        out = out.with_name(out.stem + "_algorithms.json")
+        write_json(out, {"machine": machine, "settings": settings, "results": {"algorithms": algorithms}})
+        print(f"wrote {out}")
+        return
     if "force_host_platform_device_count" in machine["xla_flags"]:
         print("warning: XLA_FLAGS forces host devices; the figures are meant for one device", file=sys.stderr)
     start = time.perf_counter()

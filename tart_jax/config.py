@@ -121,14 +121,19 @@ _ALGORITHM_SWITCHES = {
 }
 
 
+def configured(cls, values_by_algo: dict, algo: str, overrides: dict, kind: str = "algo"):
+    """`cls(**values_by_algo[algo], **overrides).validate()`, with clear errors for an unknown algo or field."""
+    if algo not in values_by_algo:
+        raise ValueError(f"unknown {kind} {algo!r}; choose one of {list(values_by_algo)}")
+    unknown = set(overrides) - {field.name for field in dataclasses.fields(cls)}
+    if unknown:
+        raise ValueError(f"unknown {cls.__name__} fields {sorted(unknown)}")
+    return cls(**{**values_by_algo[algo], **overrides}).validate()
+
+
 def config_for(algo: str, **overrides) -> TrainConfig:
     """The validated TrainConfig of `algo` (one of ALGORITHMS), with field overrides on top."""
-    if algo not in _ALGORITHM_SWITCHES:
-        raise ValueError(f"unknown algo {algo!r}; choose one of {list(ALGORITHMS)}")
-    unknown = set(overrides) - {field.name for field in dataclasses.fields(TrainConfig)}
-    if unknown:
-        raise ValueError(f"unknown TrainConfig fields {sorted(unknown)}")
-    return TrainConfig(**{**_ALGORITHM_SWITCHES[algo], **overrides}).validate()
+    return configured(TrainConfig, _ALGORITHM_SWITCHES, algo, overrides)
 
 
 def algo_of(config: TrainConfig) -> str:

@@ -99,9 +99,6 @@ _ALGORITHM_VALUES = {
 
 def offpolicy_config_for(algo: str, **overrides) -> OffPolicyConfig:
     """The validated OffPolicyConfig of `algo` (one of OFF_POLICY_ALGORITHMS), with field overrides on top."""
-    if algo not in _ALGORITHM_VALUES:
-        raise ValueError(f"unknown off-policy algo {algo!r}; choose one of {list(OFF_POLICY_ALGORITHMS)}")
-    unknown = set(overrides) - {field.name for field in dataclasses.fields(OffPolicyConfig)}
-    if unknown:
-        raise ValueError(f"unknown OffPolicyConfig fields {sorted(unknown)}")
-    return OffPolicyConfig(**{**_ALGORITHM_VALUES[algo], **overrides}).validate()
+    from tart_jax.config import configured
+
+    return configured(OffPolicyConfig, _ALGORITHM_VALUES, algo, overrides, kind="off-policy algo")
