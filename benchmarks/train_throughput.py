@@ -280,10 +280,14 @@ def forward(args: argparse.Namespace) -> list[str]:
 def print_algorithms(algorithms: dict, num_envs: int) -> None:
     """Figure 5's table."""
     print(f"\n5. every algorithm at {num_envs} envs: env-steps/s and gradient-steps/s of update_chunk, median")
-    print(f"{'algo':>7} {'env-steps/s':>12} {'gradient-steps/s':>17} {'grad steps / update':>20} {'compile s':>9}")
+    # the peer of this figure is H-PPO, measured in the same run (its own fresh process)
+    peer = algorithms.get("hppo", {}).get("env_steps", {}).get("env_steps_per_s")
+    print(f"{'algo':>7} {'env-steps/s':>12} {'vs H-PPO':>9} {'gradient-steps/s':>17} {'grad steps / update':>20} "
+          f"{'compile s':>9}")  # fmt: skip
     for algo, r in algorithms.items():
         env_rate, grad_rate = r["env_steps"]["env_steps_per_s"], r["gradient_steps"]["gradient_steps_per_s"]
-        print(f"{algo:>7} {env_rate:>12.3g} {grad_rate:>17.3g} {r['gradient_steps_per_update']:>20} "
+        ratio = f"{env_rate / peer:.2f}x" if peer else "-"
+        print(f"{algo:>7} {env_rate:>12.3g} {ratio:>9} {grad_rate:>17.3g} {r['gradient_steps_per_update']:>20} "
               f"{r['env_steps']['compile_s']:>9.1f}")  # fmt: skip
 
 

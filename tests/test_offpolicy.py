@@ -1,5 +1,7 @@
 """The shared off-policy machinery: replay buffer, common pieces, and the loop (with a stand-in algorithm)."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -73,7 +75,7 @@ def test_schedules_masks_targets_and_soft_updates():
                                   [[4.0, 5.0], [6.0, 7.0]])  # fmt: skip
 
 
-def counting_algorithm(record_dim=3):
+def counting_algorithm(record_dim=3, warmup_steps=0):
     """A stand-in learner: acts uniformly among allowed options, counts its update calls, samples the buffer."""
 
     def init(key, obs):
@@ -94,7 +96,7 @@ def counting_algorithm(record_dim=3):
         state = {"updates": state["updates"] + 1, "reward_seen": state["reward_seen"] + batch.reward.mean()}
         return state, {"loss_total": jnp.float32(0.0), "progress": batch.record.max()}
 
-    return Algorithm(init, act, greedy, update, record_dim)
+    return Algorithm(init, act, greedy, update, record_dim, warmup_steps)
 
 
 @pytest.mark.timeout(120)
@@ -119,6 +121,28 @@ def test_loop_counts_steps_starts_learning_on_time_and_is_deterministic():
     assert seeds.env_steps.shape == (2,)
     with pytest.raises(ValueError, match="multiple of num_envs"):
         offpolicy.make_train(counting_algorithm(), train, offpolicy_config_for("pdqn", replay_size=60), env, params, 10)
+
+
+@pytest.mark.timeout(120)
+def test_exploration_clock_starts_when_the_policy_first_acts():
+    env, params = probes.make_hybrid_bandit()
+    train = config_for("hppo", num_envs=8, rollout_steps=4, updates_per_chunk=5, channels=4, state_dim=16)
+    config = offpolicy_config_for("pdqn", replay_size=64, learning_starts=64, gradient_steps=3,
+                                  exploration_fraction=0.05)  # fmt: skip
+    # learning from update 2 (64 env steps); a 5-step warm-up takes updates 2 and 3 (3 calls each), so the
+    # policy first acts in update 4, from env step 96; 5 % of 800 = 40 exploration steps
+    assert offpolicy.exploration_start(5, config, 32) == 96
+    assert offpolicy.exploration_start(0, config, 32) == 0
+    assert offpolicy.exploration_start(6, dataclasses.replace(config, learning_starts=0), 32) == 64
+    for warmup, explore_from, expected in ((5, 96, [0.0, 0.0, 0.0, 0.8, 1.0]), (0, 0, [0.8, 1.0, 1.0, 1.0, 1.0])):
+        init, update_chunk = offpolicy.make_train(counting_algorithm(warmup_steps=warmup), train, config, env,
+                                                  params, total_steps=800)  # fmt: skip
+        state, metrics = jax.jit(lambda key, f=update_chunk, i=init: f(i(key)))(jax.random.PRNGKey(0))
+        np.testing.assert_allclose(np.asarray(metrics["exploration_progress"]), expected, rtol=1e-6)
+        # the replay keeps the last 64 steps (env steps 96..159, 8 per step); each record is the progress act saw
+        seen = np.asarray(state.buffer.data.record)[:, 0]
+        assert seen.min() == pytest.approx((96 - explore_from) / 40)
+        assert seen.max() == pytest.approx((152 - explore_from) / 40)
 
 
 @pytest.mark.timeout(120)

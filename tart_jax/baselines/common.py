@@ -49,12 +49,15 @@ class Algorithm(NamedTuple):
     """An off-policy learner as pure functions over its own state pytree (params, targets, optimizer states).
 
     init(key, obs_example) -> state           obs_example: one unbatched observation
-    act(state, obs, key, progress) -> Decision   obs batched (B, ...); progress = env steps / exploration steps
-                                                 (exploration schedules read it; >= 1 means fully annealed)
+    act(state, obs, key, progress) -> Decision   obs batched (B, ...); progress = env steps since the policy
+                                                 first acts / exploration steps (exploration schedules read
+                                                 it; >= 1 means fully annealed)
     greedy(state, obs) -> (option (B,), continuous (B, C))   the deterministic policy of evaluation
     update(state, buffer, key) -> (state, metrics)  one learning step; samples its own batch(es) from the
                                                  replay buffer; metrics: float32 scalars incl. "loss_total"
     record_dim: R, the width of Decision.record
+    warmup_steps: learning steps during which `act` does not use the learner's policy (HyAR's representation
+                  warm-up collects with a random policy); the exploration clock starts after them
     """
 
     init: Callable
@@ -62,6 +65,7 @@ class Algorithm(NamedTuple):
     greedy: Callable
     update: Callable
     record_dim: int
+    warmup_steps: int = 0
 
 
 class Torso(nn.Module):

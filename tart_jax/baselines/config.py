@@ -55,7 +55,7 @@ class OffPolicyConfig:
     # Adam every step, a bug we do not reproduce)
     vae_batch: int = 64  # VAE batch (reference: 64)
     vae_pretrain_steps: int = 2000  # VAE steps on the random warm-up data before TD3 starts (reference: 5000;
-    # our choice, scaled with the maze budget)
+    # scaled with the maze budget; HyAR's tuned value is 320: _ALGORITHM_VALUES)
     vae_every: int = 10  # after the warm-up, one VAE step per this many learning steps (reference: every 10
     # episodes, converted by fraction like the schedules)
     dynamics_weight: float = 1.0  # L = dynamics * MSE(ds) + parameter * MSE(x) + kl * KL (reference: 1, 2, 0.5)
@@ -92,8 +92,12 @@ _ALGORITHM_VALUES = {
     "mpdqn": {"critic_lr": 1e-3, "actor_lr": 1e-4, "tau_critic": 0.1, "tau_actor": 0.001},
     # PADDPG (Hausknecht & Stone 2016; cycraig Platform defaults): batch 32, lr 1e-3 / 1e-4, tau 0.01 / 0.01
     "paddpg": {"replay_batch": 32, "critic_lr": 1e-3, "actor_lr": 1e-4, "tau_critic": 0.01, "tau_actor": 0.01},
-    # HyAR (Li et al. 2022; TJU-DRL-LAB): TD3 256-256, lr 3e-4, tau 0.005, noise 0.1 clipped 0.5, delay 2
-    "hyar": {"critic_lr": 3e-4, "actor_lr": 3e-4, "tau_critic": 0.005, "tau_actor": 0.005},
+    # HyAR (Li et al. 2022; TJU-DRL-LAB): TD3 256-256, lr 3e-4, tau 0.005, noise 0.1 clipped 0.5, delay 2.
+    # Tuned on Easy, seed 0 (README): the exploration noise anneals over 25 % of the budget after a 320-step VAE
+    # warm-up (5 loop updates); with 5 % after 2000 steps the latent critic never learned which heading pays
+    # (its argmax agreed with the waypoint in 35 % of states) and success fell to 0.13
+    "hyar": {"critic_lr": 3e-4, "actor_lr": 3e-4, "tau_critic": 0.005, "tau_actor": 0.005,
+             "vae_pretrain_steps": 320, "exploration_fraction": 0.25},  # fmt: skip
 }
 
 

@@ -313,4 +313,6 @@ def make(train: TrainConfig, offpolicy: OffPolicyConfig, num_options: int, conti
         }  # fmt: skip
         return state._replace(steps=state.steps + 1), metrics
 
-    return common.Algorithm(init=init, act=act, greedy=greedy, update=update, record_dim=record_dim)
+    return common.Algorithm(
+        init=init, act=act, greedy=greedy, update=update, record_dim=record_dim, warmup_steps=pretrain
+    )

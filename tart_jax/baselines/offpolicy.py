@@ -5,8 +5,10 @@ on-policy trainer, `init(key) -> OffPolicyState` and `update_chunk(state) -> (st
 experiment drives both alike. One update = `rollout_steps` vectorized steps of `num_envs` envs (acting with
 the algorithm's exploration, every transition added to the replay with the episode's last observation as
 next_obs where it ended), then `gradient_steps` calls of `algorithm.update` once `learning_starts` env steps
-are in the replay; `updates_per_chunk` updates per `lax.scan`. Exploration progress = env steps /
-(exploration_fraction * total_steps) (see baselines/config.py on converting the papers' episode schedules).
+are in the replay; `updates_per_chunk` updates per `lax.scan`. Exploration progress = env steps since the
+learner's policy first acts / (exploration_fraction * total_steps) (see baselines/config.py on converting the
+papers' episode schedules): from the first step for PADDPG and P-DQN, from the end of the representation
+warm-up for HyAR (`Algorithm.warmup_steps`), whose reference anneals its noise over the RL episodes after it.
 """
 
 from __future__ import annotations
@@ -47,6 +49,7 @@ def make_train(algorithm: Algorithm, train_config: TrainConfig, config: OffPolic
     if total_steps < 1:
         raise ValueError(f"total_steps must be >= 1, got {total_steps}")
     exploration_steps = max(config.exploration_fraction * total_steps, 1.0)
+    explore_from = exploration_start(algorithm.warmup_steps, config, num_envs * rollout_steps)
     reset = jax.vmap(env.reset, (0, None))
     step = jax.vmap(env.step, (0, 0, 0, None))
 
@@ -66,7 +69,7 @@ def make_train(algorithm: Algorithm, train_config: TrainConfig, config: OffPolic
 
     def env_step(state: OffPolicyState, _):
         act_key, step_key, key = jax.random.split(state.key, 3)
-        progress = state.env_steps / exploration_steps
+        progress = jnp.maximum(state.env_steps - explore_from, 0) / exploration_steps
         decision = algorithm.act(state.params, state.obs, act_key, progress)
         obs, env_state, reward, terminated, truncated, info = step(
             jax.random.split(step_key, num_envs), state.env_state, (decision.option, decision.continuous), env_params
@@ -117,7 +120,7 @@ def make_train(algorithm: Algorithm, train_config: TrainConfig, config: OffPolic
             "success_rate": (stats["success"] * ended).sum() / episodes,
             "episode_return": (stats["episode_return"] * ended).sum() / episodes,
             "option_rate": jnp.mean(stats["option"] != 0),
-            "exploration_progress": jnp.minimum(state.env_steps / exploration_steps, 1.0),
+            "exploration_progress": jnp.clip((state.env_steps - explore_from) / exploration_steps, 0.0, 1.0),
         }
         return state.replace(updates=state.updates + 1), metrics
 
@@ -126,6 +129,17 @@ def make_train(algorithm: Algorithm, train_config: TrainConfig, config: OffPolic
         return jax.lax.scan(update, state, None, train_config.updates_per_chunk)
 
     return init, update_chunk
+
+
+def exploration_start(warmup_steps: int, config: OffPolicyConfig, steps_per_update: int) -> int:
+    """The env steps a seed has taken when its learner's policy first acts: 0 without a warm-up; else the env
+    steps before the loop update that follows the last of `warmup_steps` learning steps (learning runs
+    `gradient_steps` calls per update from the first update whose env steps reach `learning_starts`)."""
+    if warmup_steps <= 0:
+        return 0
+    first_learning_update = max(1, -(-config.learning_starts // steps_per_update))  # 1-based
+    warmup_updates = -(-warmup_steps // config.gradient_steps)
+    return (first_learning_update + warmup_updates - 1) * steps_per_update
 
 
 def env_continuous_dim(env) -> int:
