@@ -96,8 +96,14 @@ _ALGORITHM_VALUES = {
     # Tuned on Easy, seed 0 (README): the exploration noise anneals over 25 % of the budget after a 320-step VAE
     # warm-up (5 loop updates); with 5 % after 2000 steps the latent critic never learned which heading pays
     # (its argmax agreed with the waypoint in 35 % of states) and success fell to 0.13
-    "hyar": {"critic_lr": 3e-4, "actor_lr": 3e-4, "tau_critic": 0.005, "tau_actor": 0.005,
-             "vae_pretrain_steps": 320, "exploration_fraction": 0.25},  # fmt: skip
+    "hyar": {
+        "critic_lr": 3e-4,
+        "actor_lr": 3e-4,
+        "tau_critic": 0.005,
+        "tau_actor": 0.005,
+        "vae_pretrain_steps": 320,
+        "exploration_fraction": 0.25,
+    },
 }
 
 
