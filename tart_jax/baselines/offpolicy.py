@@ -50,6 +50,11 @@ def make_train(algorithm: Algorithm, train_config: TrainConfig, config: OffPolic
         raise ValueError(f"total_steps must be >= 1, got {total_steps}")
     exploration_steps = max(config.exploration_fraction * total_steps, 1.0)
     explore_from = exploration_start(algorithm.warmup_steps, config, num_envs * rollout_steps)
+
+    def exploration_progress(env_steps: jax.Array) -> jax.Array:
+        """Env steps since the policy first acts / exploration steps (unclipped: schedules clip it)."""
+        return jnp.maximum(env_steps - explore_from, 0) / exploration_steps
+
     reset = jax.vmap(env.reset, (0, None))
     step = jax.vmap(env.step, (0, 0, 0, None))
 
@@ -69,8 +74,7 @@ def make_train(algorithm: Algorithm, train_config: TrainConfig, config: OffPolic
 
     def env_step(state: OffPolicyState, _):
         act_key, step_key, key = jax.random.split(state.key, 3)
-        progress = jnp.maximum(state.env_steps - explore_from, 0) / exploration_steps
-        decision = algorithm.act(state.params, state.obs, act_key, progress)
+        decision = algorithm.act(state.params, state.obs, act_key, exploration_progress(state.env_steps))
         obs, env_state, reward, terminated, truncated, info = step(
             jax.random.split(step_key, num_envs), state.env_state, (decision.option, decision.continuous), env_params
         )
@@ -120,7 +124,7 @@ def make_train(algorithm: Algorithm, train_config: TrainConfig, config: OffPolic
             "success_rate": (stats["success"] * ended).sum() / episodes,
             "episode_return": (stats["episode_return"] * ended).sum() / episodes,
             "option_rate": jnp.mean(stats["option"] != 0),
-            "exploration_progress": jnp.clip((state.env_steps - explore_from) / exploration_steps, 0.0, 1.0),
+            "exploration_progress": jnp.minimum(exploration_progress(state.env_steps), 1.0),
         }
         return state.replace(updates=state.updates + 1), metrics
 
