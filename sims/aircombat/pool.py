@@ -13,7 +13,6 @@ import multiprocessing as mp
 import pickle
 import sys
 import time
-import traceback
 import types
 import weakref
 from collections.abc import Callable
@@ -24,43 +23,20 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from sims.aircombat.pool_worker import EnvRunner, Layout, WorkerError, layout_nbytes, layout_views, worker_main
+
 if TYPE_CHECKING:
     import gymnasium
 
 # spawn, not fork: a parent that has imported JAX runs XLA threads, and a forked child inherits their locks
 # in whatever state they were (JAX warns; the child can deadlock). A spawned worker is a fresh interpreter
-# that imports numpy, this module and env_fn's module only (_hidden_main); forkserver, as safe, leaves a
+# that imports numpy, pool_worker and env_fn's module only (_hidden_main); forkserver, as safe, leaves a
 # server process behind.
 _START_METHOD = "spawn"
-
-Layout = dict[str, tuple[tuple[int, ...], str]]
-
-
-class WorkerError(RuntimeError):
-    """An env raised (in a worker or in-process); `env_index` names it and the message holds its traceback."""
-
-    def __init__(self, env_index: int, traceback_text: str):
-        super().__init__(f"env {env_index} of the pool raised:\n{traceback_text}")
-        self.env_index = env_index
-        self.traceback_text = traceback_text
 
 
 class PoolTimeoutError(TimeoutError):
     """A worker did not answer within the pool's timeout. The pool is unusable afterwards: close() it."""
-
-
-def _nbytes(layout: Layout) -> int:
-    """The size of a buffer holding the arrays of `layout`, each padded to 8 bytes (the layout `_views` uses)."""
-    return sum((int(np.prod(shape)) * np.dtype(dtype).itemsize + 7) // 8 * 8 for shape, dtype in layout.values())
-
-
-def _views(buffer: Any, layout: Layout) -> dict[str, np.ndarray]:
-    """The named arrays of `layout` as views into `buffer` (shared memory, or a bytearray in-process)."""
-    arrays, offset = {}, 0
-    for name, (shape, dtype) in layout.items():
-        arrays[name] = np.ndarray(shape, dtype, buffer=buffer, offset=offset)
-        offset += (arrays[name].nbytes + 7) // 8 * 8
-    return arrays
 
 
 @contextlib.contextmanager
@@ -78,90 +54,6 @@ def _hidden_main():
         sys.modules["__main__"] = main
 
 
-@contextlib.contextmanager
-def _blame(index: int):
-    """Re-raise any exception of the block as a WorkerError naming env `index`."""
-    try:
-        yield
-    except Exception as exc:
-        raise WorkerError(index, traceback.format_exc()) from exc
-
-
-class _EnvRunner:
-    """Envs `first .. first + count - 1` of the pool; reads actions from and writes outputs to the pool arrays."""
-
-    def __init__(self, env_fn: Callable[[], gymnasium.Env], first: int, count: int):
-        self.first = first
-        self.envs = []
-        for index in range(first, first + count):
-            with _blame(index):
-                self.envs.append(env_fn())
-
-    def reset(self, arrays: dict[str, np.ndarray], seeds: list[int] | None) -> None:
-        """Reset every env (seeds[k] for env first + k, or each env's own RNG when None)."""
-        for k, env in enumerate(self.envs):
-            with _blame(self.first + k):
-                obs, info = env.reset(seed=None if seeds is None else seeds[k])
-                _write_first(arrays, self.first + k, obs, info)
-
-    def step(self, arrays: dict[str, np.ndarray]) -> list[tuple[int, dict]]:
-        """Step each env with its row of a_d / a_c, auto-resetting. -> [(env_index, info["episode"])] of the ended."""
-        episodes = []
-        for k, env in enumerate(self.envs):
-            index = self.first + k
-            with _blame(index):
-                # copy: an env may keep the action, and the shared row is overwritten next step
-                action = (int(arrays["a_d"][index]), arrays["a_c"][index].copy())
-                obs, reward, terminated, truncated, info = env.step(action)
-                arrays["final_obs"][index] = np.asarray(obs, np.float32).reshape(-1)
-                arrays["reward"][index] = reward
-                arrays["terminated"][index] = terminated
-                arrays["truncated"][index] = truncated
-                if terminated or truncated:
-                    episodes.append((index, dict(info.get("episode", {}))))
-                    obs, info = env.reset()
-                _write_first(arrays, index, obs, info)
-        return episodes
-
-    def close(self) -> None:
-        """Close every env."""
-        for env in self.envs:
-            env.close()
-
-
-def _write_first(arrays: dict[str, np.ndarray], index: int, obs: np.ndarray, info: dict) -> None:
-    arrays["obs"][index] = np.asarray(obs, np.float32).reshape(-1)
-    # all actions allowed when an env publishes no mask: the pool stays usable for plain gymnasium envs
-    arrays["action_mask"][index] = info["action_mask"] if "action_mask" in info else True
-
-
-def _worker_main(conn, env_fn, shm_name: str, layout: Layout, first: int, count: int, seeds: list | None) -> None:
-    """A worker's loop: build its envs (and reset them with `seeds` after a restart), then answer commands."""
-    shm = SharedMemory(name=shm_name)
-    arrays = _views(shm.buf, layout)
-    runner = None
-    try:
-        runner = _EnvRunner(env_fn, first, count)
-        if seeds is not None:
-            runner.reset(arrays, seeds)
-        conn.send(("ok", None))
-        while True:
-            command, payload = conn.recv()
-            if command == "close":
-                break
-            reply = runner.reset(arrays, payload) if command == "reset" else runner.step(arrays)
-            conn.send(("ok", reply))
-    except WorkerError as error:
-        conn.send(("error", (error.env_index, error.traceback_text)))
-    except (EOFError, KeyboardInterrupt):
-        pass  # the parent is gone, or Ctrl-C reached the whole process group: the parent reports it
-    finally:
-        if runner is not None:
-            runner.close()
-        del arrays  # the views pin shm.buf; close() fails while they exist
-        shm.close()
-
-
 @dataclass
 class _Worker:
     process: Any  # multiprocessing Process
@@ -171,7 +63,7 @@ class _Worker:
     restarts: int = 0
 
 
-def _shutdown(workers: list[_Worker], runner: _EnvRunner | None, shm: SharedMemory | None, polite: list[bool]) -> None:
+def _shutdown(workers: list[_Worker], runner: EnvRunner | None, shm: SharedMemory | None, polite: list[bool]) -> None:
     """Stop the workers (close command, then SIGTERM, then SIGKILL), close in-process envs, unlink the memory."""
     for worker in workers if polite[0] else []:
         with contextlib.suppress(OSError):  # already dead
@@ -238,21 +130,21 @@ class EnvPool:
         shapes = ((n, d), (n, d), (n,), (n,), (n,), (n, num_discrete), (n,), (n, self.action_dim))
         dtypes = ("float32", "float32", "float32", "bool", "bool", "bool", "int64", "float32")
         self._layout: Layout = dict(zip(names, zip(shapes, dtypes, strict=True), strict=True))
-        nbytes = _nbytes(self._layout)
+        nbytes = layout_nbytes(self._layout)
         self._workers: list[_Worker] = []
-        self._runner: _EnvRunner | None = None
+        self._runner: EnvRunner | None = None
         self._shm: SharedMemory | None = None
         self._polite = [True]  # cleared when a worker may be stuck, so close() does not wait on it
         self._broken: str | None = None
         self._has_reset = False
         self._last_obs = np.zeros((n, d), np.float32)
         if num_workers == 0:
-            self._arrays = _views(bytearray(nbytes), self._layout)
-            self._runner = _EnvRunner(env_fn, 0, num_envs)
+            self._arrays = layout_views(bytearray(nbytes), self._layout)
+            self._runner = EnvRunner(env_fn, 0, num_envs)
         else:
             self._ctx = mp.get_context(_START_METHOD)
             self._shm = SharedMemory(create=True, size=nbytes)
-            self._arrays = _views(self._shm.buf, self._layout)
+            self._arrays = layout_views(self._shm.buf, self._layout)
         # registered before any worker starts, so a failed start (or a pool never closed) still cleans up
         self._finalizer = weakref.finalize(self, _shutdown, self._workers, self._runner, self._shm, self._polite)
         blocks = np.array_split(np.arange(num_envs), max(num_workers, 1))
@@ -354,7 +246,7 @@ class EnvPool:
     def _start(self, first: int, count: int, seeds: list[int] | None = None) -> _Worker:
         parent_conn, child_conn = self._ctx.Pipe()
         args = (child_conn, self.env_fn, self._shm.name, self._layout, first, count, seeds)
-        process = self._ctx.Process(target=_worker_main, args=args, daemon=True, name=f"EnvPool-envs-{first}")
+        process = self._ctx.Process(target=worker_main, args=args, daemon=True, name=f"EnvPool-envs-{first}")
         try:
             with _hidden_main():
                 process.start()
