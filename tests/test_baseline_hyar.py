@@ -9,7 +9,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from offpolicy_helpers import TINY_OFFPOLICY, TINY_TRAIN, train_and_evaluate
+from offpolicy_helpers import TINY_OFFPOLICY, TINY_TRAIN, train_and_evaluate_seeds
+from train_helpers import LEARNING_SEEDS, passing
 
 from envs_jax import probes
 from tart_jax.baselines import hyar, offpolicy_config_for, replay
@@ -164,19 +165,31 @@ BANDIT_OVERRIDES = {"vae_pretrain_steps": 500, "vae_lr": 1e-3, "lsc_samples": 10
                     "actor_lr": 1e-3, "critic_lr": 1e-3, "exploration_fraction": 0.8}  # fmt: skip
 # the scenario's schedule: a 2-step warm-up, a VAE step every 3rd learning step, the actor every 2nd
 PRETRAIN, VAE_EVERY, DELAY, UPDATES, ROWS = 2, 3, 2, 6, 256
+# HyAR's probe results spread most (a seed can leave the actor on a wrong option in one context): 4 of the 6
+HYAR_PASSES = 4
 MASKS = np.array([[True, True, True], [True, True, False], [False, True, False], [True, False, True]])
 
 
 @pytest.fixture(scope="module")
-def learned():
-    # the tied bandit of the TART tests (an a_c ignoring a_d would be capped at 1/3): 0.891 at seed 0
+def learned_seeds():
+    """The tied bandit of the TART tests (an a_c ignoring a_d would be capped at 1/3), trained on every learning
+    seed; the scenario below starts from seed 0's state."""
     env, params = probes.make_hybrid_bandit(decoy_value=1.0)
-    return train_and_evaluate("hyar", env, params, total_steps=8000, seed=0, offpolicy_overrides=BANDIT_OVERRIDES)
+    return train_and_evaluate_seeds("hyar", env, params, 8000, LEARNING_SEEDS, offpolicy_overrides=BANDIT_OVERRIDES)
 
 
-@pytest.mark.timeout(300)
-def test_hyar_solves_the_hybrid_bandit(learned):
-    assert learned["mean_return"] >= 0.8, learned["mean_return"]  # optimum 1.0, uniform random 0.043
+@pytest.fixture(scope="module")
+def learned(learned_seeds):
+    return {"state": jax.tree.map(lambda x: x[0], learned_seeds["state"])}
+
+
+@pytest.mark.timeout(600)
+def test_hyar_solves_the_hybrid_bandit(learned_seeds):
+    """Optimum 1.0, uniform random 0.043. Greedy return after 8000 env steps on a 2-core AMD EPYC: seeds 0-7
+    vmapped 0.927 0.920 0.919 0.950 0.985 0.819 0.911 0.885; seeds 0-5, one per host device, 0.943 0.922 0.935
+    0.885 0.986 0.809. (On the Intel Xeon of an earlier session seeds 4 and 6 of 0-9 stopped at ~0.6: hence k of n.)"""
+    count, message = passing(learned_seeds["mean_return"], 0.8)
+    assert count >= HYAR_PASSES, message
 
 
 def scheduled_algorithm():
@@ -329,9 +342,12 @@ def test_update_vmaps_over_seeds(learned):
     assert new_state.steps.shape == (2,) and metrics["loss_total"].shape == (2,)
 
 
-@pytest.mark.timeout(300)
+@pytest.mark.timeout(900)
 def test_solves_the_markov_two_step_probe():
-    # show_context=True: with c hidden at step 2 the one-step TD target averages over contexts (0.23-0.36 reached)
+    """show_context=True: with c hidden at step 2 the one-step TD target averages over contexts (0.23-0.36
+    reached); a_c ignoring d1: <= 1/3. Greedy return after 16,000 env steps, seeds 0-5, one per host device,
+    2-core AMD EPYC: 0.970 0.988 0.980 0.952 0.988 0.988."""
     env, params = probes.make_two_step_probe(show_context=True)
-    result = train_and_evaluate("hyar", env, params, total_steps=16_000, seed=0, offpolicy_overrides=BANDIT_OVERRIDES)
-    assert result["mean_return"] >= 0.8, result["mean_return"]  # 0.974 at seed 0; a_c ignoring d1: <= 1/3
+    result = train_and_evaluate_seeds("hyar", env, params, 16_000, LEARNING_SEEDS, offpolicy_overrides=BANDIT_OVERRIDES)
+    count, message = passing(result["mean_return"], 0.8)
+    assert count >= HYAR_PASSES, message

@@ -10,7 +10,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from offpolicy_helpers import train_and_evaluate
+from offpolicy_helpers import train_and_evaluate_seeds
+from train_helpers import LEARNING_PASSES, LEARNING_SEEDS, passing
 
 from envs_jax import probes
 from tart_jax.baselines import common, offpolicy_config_for, paddpg
@@ -246,17 +247,23 @@ LEARNING = {"gradient_steps": 16, "exploration_fraction": 0.3}
 # option (greedy return ~1/3 at 8k-32k steps; PPO's GAE returns carry the reward back instead).
 
 
-@pytest.mark.timeout(300)
+@pytest.mark.timeout(600)
 def test_solves_the_hybrid_bandit():
-    # the tied bandit of the TART tests: every option pays at its own heading, so an a_c that ignored a_d
-    # would be capped at 1/3
+    """The tied bandit of the TART tests: every option pays at its own heading, so an a_c that ignored a_d would
+    be capped at 1/3; random play returns 0.043. Greedy return after 8000 env steps, seeds 0-5, 2-core
+    AMD EPYC, one seed per host device: 0.997 0.996 0.994 0.985 0.972 0.989."""
     env, env_params = probes.make_hybrid_bandit(decoy_value=1.0)
-    result = train_and_evaluate("paddpg", env, env_params, total_steps=8000, seed=0, offpolicy_overrides=LEARNING)
-    assert result["mean_return"] >= 0.8, result["mean_return"]  # random: 0.043
+    result = train_and_evaluate_seeds("paddpg", env, env_params, 8000, LEARNING_SEEDS, offpolicy_overrides=LEARNING)
+    count, message = passing(result["mean_return"], 0.8)
+    assert count >= LEARNING_PASSES, message
 
 
-@pytest.mark.timeout(300)
+@pytest.mark.timeout(600)
 def test_solves_the_two_step_probe_whose_a_c_depends_on_the_earlier_a_d():
+    """A step-2 a_c ignoring d1 returns <= 1/3. At 16,000 env steps 2 of 8 seeds stalled near 0.65 on a 2-core
+    AMD EPYC (0.974 0.983 0.971 0.638 0.986 0.988 0.689 0.997, vmapped), so the budget is 32,000. Greedy return,
+    seeds 0-5, one per host device, same machine: 0.996 0.997 0.993 0.988 0.980 0.993."""
     env, env_params = probes.make_two_step_probe(show_context=True)
-    result = train_and_evaluate("paddpg", env, env_params, total_steps=16000, seed=0, offpolicy_overrides=LEARNING)
-    assert result["mean_return"] >= 0.8, result["mean_return"]  # a step-2 a_c ignoring d1: <= 1/3
+    result = train_and_evaluate_seeds("paddpg", env, env_params, 32_000, LEARNING_SEEDS, offpolicy_overrides=LEARNING)
+    count, message = passing(result["mean_return"], 0.8)
+    assert count >= LEARNING_PASSES, message

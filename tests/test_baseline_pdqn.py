@@ -9,7 +9,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from offpolicy_helpers import train_and_evaluate
+from offpolicy_helpers import train_and_evaluate_seeds
+from train_helpers import LEARNING_PASSES, LEARNING_SEEDS, passing
 
 from envs_jax import probes
 from tart_jax.baselines import common, pdqn, replay
@@ -276,19 +277,26 @@ def test_update_routing_targets_and_determinism():
 # ----------------------------------------------------------------------------------------------- learning
 
 
-@pytest.mark.timeout(180)
+@pytest.mark.timeout(600)
 @pytest.mark.parametrize("algo", ["pdqn", "mpdqn"])
 def test_solves_hybrid_bandit(algo):
-    # the tied bandit of the TART tests: an a_c ignoring a_d would be capped at 1/3
+    """The tied bandit of the TART tests: an a_c ignoring a_d would be capped at 1/3; random 0.043, optimal 1.0.
+    At 8000 env steps P-DQN's seed 3 stopped at 0.751 on a 2-core AMD EPYC (0.889 0.944 0.957 0.751 0.996 0.964),
+    so the budget is 16,000. Greedy return, seeds 0-5, one per host device, same machine: pdqn 0.870 0.887 0.988
+    0.875 0.967 0.969; mpdqn 1.000 1.000 0.999 1.000 0.999 1.000."""
     env, env_params = probes.make_hybrid_bandit(decoy_value=1.0)
-    result = train_and_evaluate(algo, env, env_params, total_steps=8000, seed=0)
-    assert result["mean_return"] >= 0.8, result["mean_return"]  # random: 0.043, optimal: 1.0
+    result = train_and_evaluate_seeds(algo, env, env_params, 16_000, LEARNING_SEEDS)
+    count, message = passing(result["mean_return"], 0.8)
+    assert count >= LEARNING_PASSES, message
 
 
-@pytest.mark.timeout(120)
+@pytest.mark.timeout(600)
 @pytest.mark.parametrize("algo", ["pdqn", "mpdqn"])
 def test_solves_the_markov_two_step_probe(algo):
-    # show_context=True: with c hidden at step 2 a one-step target is the same for every context (~1/3 reached)
+    """show_context=True: with c hidden at step 2 a one-step target is the same for every context (~1/3 reached);
+    a step-2 a_c ignoring d1 returns <= 1/3. Greedy return after 16,000 env steps, seeds 0-5, one per host
+    device, 2-core AMD EPYC: pdqn 0.988 0.982 0.990 0.977 0.980 0.930; mpdqn 0.999 0.994 0.999 0.998 0.996 0.992."""
     env, env_params = probes.make_two_step_probe(show_context=True)
-    result = train_and_evaluate(algo, env, env_params, total_steps=16_000, seed=0)
-    assert result["mean_return"] >= 0.8, result["mean_return"]  # a step-2 a_c ignoring d1: <= 1/3
+    result = train_and_evaluate_seeds(algo, env, env_params, 16_000, LEARNING_SEEDS)
+    count, message = passing(result["mean_return"], 0.8)
+    assert count >= LEARNING_PASSES, message

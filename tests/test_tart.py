@@ -7,7 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from train_helpers import train
+from train_helpers import LEARNING_PASSES, LEARNING_SEEDS, passing, train, train_seeds
 
 import envs_jax.maze as maze
 from envs_jax import probes
@@ -44,21 +44,27 @@ def rollout_batch(config, env, env_params, seed=0, rollouts=2):
 
 @pytest.mark.parametrize("algo", ["tart", "hppo"])
 def test_solves_the_hybrid_bandit_that_needs_a_c_given_a_d(algo):
-    # decoy_value=1: every option pays at its own heading, so an a_c that ignores a_d is capped at 1/3
-    # (probes.py); random play returns 0.043
+    """decoy_value=1: every option pays at its own heading, so an a_c that ignores a_d is capped at 1/3
+    (probes.py); random play returns 0.043. Mean return of the last 5 updates, seeds 0-5, one per host device,
+    2-core AMD EPYC: tart 0.991 0.991 0.992 0.987 0.990 0.983; hppo 0.993 0.946 0.972 0.977 0.981 0.987 (seeds 0-7
+    vmapped on one device, i.e. other rounding: tart >= 0.951, hppo >= 0.911)."""
     env, params = probes.make_hybrid_bandit(decoy_value=1.0)
     config = config_for(algo, num_envs=64, rollout_steps=16, updates_per_chunk=10, learning_rate=1e-3, history_len=1)
-    _, metrics = train(env, params, config, chunks=2)
-    assert metrics["episode_return"][-5:].mean() >= 0.8, metrics["episode_return"]
+    _, metrics = train_seeds(env, params, config, LEARNING_SEEDS, chunks=2)
+    count, message = passing(metrics["episode_return"][:, -5:].mean(1), 0.8)
+    assert count >= LEARNING_PASSES, message
 
 
 @pytest.mark.parametrize("algo", ["tart", "hppo"])
 def test_solves_the_two_step_probe_whose_a_c_depends_on_the_earlier_a_d(algo):
-    # step 2 must pick the heading of the option taken at step 1; ignoring it caps the return at 1/3
+    """Step 2 must pick the heading of the option taken at step 1; ignoring it caps the return at 1/3. Mean return
+    of the last 5 updates, seeds 0-5, one per host device, 2-core AMD EPYC: tart 0.984 0.955 0.948 0.987 0.962 0.987;
+    hppo 0.971 0.966 0.986 0.910 0.968 0.889 (seeds 0-7 vmapped: tart >= 0.915, hppo >= 0.887)."""
     env, params = probes.make_two_step_probe()
     config = config_for(algo, num_envs=64, rollout_steps=16, updates_per_chunk=10, learning_rate=1e-3, history_len=2)
-    _, metrics = train(env, params, config, chunks=3)
-    assert metrics["episode_return"][-5:].mean() >= 0.8, metrics["episode_return"]
+    _, metrics = train_seeds(env, params, config, LEARNING_SEEDS, chunks=3)
+    count, message = passing(metrics["episode_return"][:, -5:].mean(1), 0.8)
+    assert count >= LEARNING_PASSES, message
 
 
 def test_the_stored_code_and_log_probs_are_reproduced_by_the_loss(easy_rollouts):
