@@ -37,6 +37,7 @@ import numpy as np
 from flax import struct
 
 from envs_jax.core import Environment
+from envs_jax.spec import GRID, MASK, VECTOR, EnvSpec, ObsField
 
 NOOP, NUM_OPTIONS, NUM_CONTEXTS, OBS_SIZE = 0, 3, 3, 5
 SUCCESS_THRESHOLD = 0.9  # an episode succeeds when it terminates with return >= this
@@ -83,6 +84,15 @@ class ProbeEnv(Environment):
 
     obs_size = OBS_SIZE
     num_actions = NUM_OPTIONS
+    # the maze's observation structure and heading (envs_jax/spec.py)
+    spec = EnvSpec(
+        observation=(
+            ObsField("local", (2, OBS_SIZE, OBS_SIZE), GRID),
+            ObsField("vector", (len(VECTOR_FEATURES),), VECTOR),
+            ObsField("action_mask", (NUM_OPTIONS,), MASK),
+        ),
+        num_options=NUM_OPTIONS, continuous_dim=2, dynamics_features="vector",
+    )  # fmt: skip
 
     def observation_space(self, params: ProbeParams) -> gymnasium.spaces.Dict:
         m = self.obs_size
@@ -216,3 +226,74 @@ def make_two_step_probe(decoy_value: float = 0.0, horizon: int = 2, show_context
     the whole episode (PPO's GAE) can. The step-2 a_c must still depend on the step-1 a_d in both variants.
     """
     return TwoStepProbe(), make_params(horizon, decoy_value, show_context=show_context)
+
+
+# --------------------------------------------------------------------------------------------------- box bandit
+
+BOX_NUM_OPTIONS = BOX_NUM_CONTEXTS = BOX_CONTINUOUS_DIM = 4
+# option -> its best a_c in [0, 1]^4: pairwise >= 0.84 apart, each disc of radius sqrt(BOX_TOLERANCE) = 0.39
+BOX_TARGET = ((0.2, 0.2, 0.8, 0.5), (0.8, 0.2, 0.2, 0.5), (0.2, 0.8, 0.2, 0.5), (0.8, 0.8, 0.8, 0.5))
+BOX_TOLERANCE = 0.15
+
+
+@struct.dataclass
+class BoxParams:
+    """What a `BoxBandit` episode depends on."""
+
+    target: jax.Array  # float32[4, 4]: h_d, the best a_c of each option
+    target_option: jax.Array  # int32[4]: the option that pays 1 in each context
+    decoy_value: float = 1.0  # reward scale of the other options (1: every option pays at its own a_c)
+    tolerance: float = BOX_TOLERANCE
+    horizon: int = 1
+
+
+class BoxBandit(Environment):
+    """A one-step hybrid bandit shaped like the air combat's action and not like the maze's observation: a
+    single vector field "features" (the one-hot of a context c in {0..3}; no grid, no action mask) and
+    a_c in [0, 1]^4 (the air combat's stick and throttle box). Executing option d with a_c pays
+
+        r = v(c, d) * max(0, 1 - |a_c - h_d|^2 / tol),   v = 1 if d == target_option[c] else decoy_value,
+
+    and terminates. With decoy_value = 1 (default) every option pays 1 at its own h_d: the discs are disjoint,
+    so an a_c that ignores a_d returns at most 1/4, and a learner must build its encoder and its squashing
+    onto [0, 1]^4 from `spec` alone. A uniformly random policy (a_d and a_c uniform) returns 0.029 (a Monte
+    Carlo estimate over 2M draws)."""
+
+    num_actions = BOX_NUM_OPTIONS
+    spec = EnvSpec(
+        observation=(ObsField("features", (BOX_NUM_CONTEXTS,), VECTOR),),
+        num_options=BOX_NUM_OPTIONS, continuous_dim=BOX_CONTINUOUS_DIM, continuous_low=0.0, continuous_high=1.0,
+    )  # fmt: skip
+
+    def reset_env(self, key: jax.Array, params: BoxParams) -> tuple[dict, ProbeState]:
+        state = ProbeState(
+            context=jax.random.randint(key, (), 0, BOX_NUM_CONTEXTS, jnp.int32), previous_option=jnp.int32(-1),
+            time=jnp.int32(0), episode_return=jnp.float32(0.0), invalid_options=jnp.int32(0),
+        )  # fmt: skip
+        return self._observe(state), state
+
+    def _observe(self, state: ProbeState) -> dict:
+        return {"features": jax.nn.one_hot(state.context, BOX_NUM_CONTEXTS, dtype=jnp.float32)}
+
+    def reward(self, context: jax.Array, option: jax.Array, continuous: jax.Array, params: BoxParams) -> jax.Array:
+        value = jnp.where(option == params.target_option[context], 1.0, params.decoy_value)
+        distance = jnp.sum((continuous - params.target[option]) ** 2)
+        return (value * jnp.maximum(0.0, 1.0 - distance / params.tolerance)).astype(jnp.float32)
+
+    def step_env(self, key: jax.Array, state: ProbeState, action, params: BoxParams):
+        option, continuous = action
+        option = jnp.clip(jnp.asarray(option, jnp.int32), 0, BOX_NUM_OPTIONS - 1)
+        continuous = jnp.clip(jnp.asarray(continuous, jnp.float32), 0.0, 1.0)
+        reward = self.reward(state.context, option, continuous, params)
+        state = state.replace(time=state.time + 1, episode_return=state.episode_return + reward)
+        info = {"success": state.episode_return >= SUCCESS_THRESHOLD, "episode_return": state.episode_return,
+                "episode_length": state.time}  # fmt: skip
+        return self._observe(state), state, reward, jnp.bool_(True), jnp.bool_(False), info
+
+
+def make_box_bandit(decoy_value: float = 1.0) -> tuple[BoxBandit, BoxParams]:
+    """(env, params) of the [0, 1]^4 vector-only bandit (decoy_value = 1: the tied variant)."""
+    return BoxBandit(), BoxParams(
+        target=jnp.asarray(BOX_TARGET, jnp.float32), target_option=jnp.arange(BOX_NUM_OPTIONS, dtype=jnp.int32),
+        decoy_value=decoy_value,
+    )  # fmt: skip

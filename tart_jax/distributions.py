@@ -1,7 +1,8 @@
 """The hybrid action distribution of Eq. (8): pi_d(a_d | s) * pi_c(a_c | s, a_d, q).
 
 The discrete actor is a categorical over the valid options (`masked_categorical`); the continuous actor
-is a tanh-squashed diagonal Gaussian on [-1, 1]^D (`TanhNormal`). TART trains the two with separate PPO
+is a tanh-squashed diagonal Gaussian on [-1, 1]^D, affinely mapped onto the env's action box where the env
+declares another one (`TanhNormal`, e.g. the air combat's [0, 1]^4). TART trains the two with separate PPO
 ratios, so `hybrid_log_prob` returns the two log-probabilities apart, never their sum.
 
 Rollouts should store the pre-tanh sample u (`HybridAction.pre_tanh`): `log_prob_pre_tanh(u)` is exact,
@@ -70,6 +71,21 @@ class TanhNormal:
 
     mean: jax.Array
     log_std: jax.Array
+    # the action box [center - half_width, center + half_width] that a = center + half_width * tanh(u) lands in,
+    # as static tuples of D floats; None is [-1, 1]^D (and computes exactly the unscaled formulas)
+    center: tuple[float, ...] | None = struct.field(pytree_node=False, default=None)
+    half_width: tuple[float, ...] | None = struct.field(pytree_node=False, default=None)
+
+    def squash(self, pre_tanh: jax.Array) -> jax.Array:
+        """a = center + half_width * tanh(u), in the action box; (..., D)."""
+        if self.center is None:
+            return jnp.tanh(pre_tanh)
+        center, half_width = (jnp.asarray(bound, pre_tanh.dtype) for bound in (self.center, self.half_width))
+        return center + half_width * jnp.tanh(pre_tanh)
+
+    def _log_scale(self) -> jax.Array | float:
+        """sum_D log(half_width): the log-Jacobian of the affine map from [-1, 1]^D onto the box."""
+        return 0.0 if self.center is None else float(sum(math.log(width) for width in self.half_width))
 
     def sample_pre_tanh(self, key: jax.Array) -> jax.Array:
         """u ~ N(mean, std^2), reparameterised; (..., D). The same key gives the u under `sample(key)`."""
@@ -77,22 +93,27 @@ class TanhNormal:
         return self.mean + jnp.exp(self.log_std) * noise
 
     def sample(self, key: jax.Array) -> jax.Array:
-        """a = tanh(u) in [-1, 1]^D; (..., D)."""
-        return jnp.tanh(self.sample_pre_tanh(key))
+        """a = squash(u) in the action box; (..., D)."""
+        return self.squash(self.sample_pre_tanh(key))
 
     def sample_and_log_prob(self, key: jax.Array) -> tuple[jax.Array, jax.Array]:
         """(a (..., D), log p(a) (...)), the log-density computed from u, not by inverting a."""
         pre_tanh = self.sample_pre_tanh(key)
-        return jnp.tanh(pre_tanh), self.log_prob_pre_tanh(pre_tanh)
+        return self.squash(pre_tanh), self.log_prob_pre_tanh(pre_tanh)
 
     def log_prob_pre_tanh(self, pre_tanh: jax.Array) -> jax.Array:
-        """log p(a = tanh(u)) = sum_D [log N(u; mean, std) - log(1 - tanh(u)^2)]; u (..., D) -> (...)."""
+        """log p(a = squash(u)) = sum_D [log N(u; mean, std) - log(1 - tanh(u)^2) - log half_width];
+        u (..., D) -> (...). The last term is 0 on [-1, 1]^D."""
         standardised = (pre_tanh - self.mean) * jnp.exp(-self.log_std)
         log_normal = -0.5 * jnp.square(standardised) - self.log_std - _HALF_LOG_TWO_PI
-        return jnp.sum(log_normal - _log_one_minus_tanh_squared(pre_tanh), axis=-1)
+        log_density = jnp.sum(log_normal - _log_one_minus_tanh_squared(pre_tanh), axis=-1)
+        return log_density if self.center is None else log_density - self._log_scale()
 
     def log_prob(self, action: jax.Array) -> jax.Array:
-        """log p(a) for a stored action a (..., D) -> (...), via u = arctanh(clip(a, +-(1 - ARCTANH_EPSILON)))."""
+        """log p(a) for a stored action a (..., D) in the box -> (...), via u = arctanh(clip(y, +-(1 -
+        ARCTANH_EPSILON))) of y = (a - center) / half_width."""
+        if self.center is not None:
+            action = (action - jnp.asarray(self.center, action.dtype)) / jnp.asarray(self.half_width, action.dtype)
         clipped = jnp.clip(action, -1.0 + ARCTANH_EPSILON, 1.0 - ARCTANH_EPSILON)
         return self.log_prob_pre_tanh(jnp.arctanh(clipped))
 
@@ -119,14 +140,23 @@ class TanhNormal:
         return self.base_entropy() + jnp.mean(log_jacobian, axis=0)
 
     def mode(self) -> jax.Array:
-        """tanh(mean), the deterministic action for evaluation; (..., D)."""
-        return jnp.tanh(self.mean)
+        """squash(mean), the deterministic action for evaluation; (..., D)."""
+        return self.squash(self.mean)
 
 
-def tanh_normal(mean: jax.Array, log_std: jax.Array, min_log_std: float = -5.0, max_log_std: float = 2.0) -> TanhNormal:
-    """A `TanhNormal` from network outputs mean (..., D) and log_std (..., D), log_std clipped to the range."""
+def tanh_normal(mean: jax.Array, log_std: jax.Array, min_log_std: float = -5.0, max_log_std: float = 2.0,
+                bounds: tuple[tuple[float, ...], tuple[float, ...]] | None = None) -> TanhNormal:  # fmt: skip
+    """A `TanhNormal` from network outputs mean (..., D) and log_std (..., D), log_std clipped to the range.
+
+    bounds = (low, high), D floats each: a lands in [low, high] (None, or exactly [-1, 1]^D: the plain tanh)."""
     chex.assert_equal_shape([mean, log_std])
-    return TanhNormal(mean=mean, log_std=jnp.clip(log_std, min_log_std, max_log_std))
+    log_std = jnp.clip(log_std, min_log_std, max_log_std)
+    if bounds is None or all(low == -1.0 and high == 1.0 for low, high in zip(*bounds, strict=True)):
+        return TanhNormal(mean=mean, log_std=log_std)
+    low, high = (tuple(float(v) for v in bound) for bound in bounds)
+    center = tuple((a + b) / 2 for a, b in zip(low, high, strict=True))
+    half_width = tuple((b - a) / 2 for a, b in zip(low, high, strict=True))
+    return TanhNormal(mean=mean, log_std=log_std, center=center, half_width=half_width)
 
 
 @struct.dataclass

@@ -4,7 +4,7 @@
 vmap it over seeds). Each env plays exactly its first episode (the scan runs the env's horizon, after which
 every episode has terminated or been truncated); the metrics the env reports at that episode's end are kept.
 
-Choice (the paper is silent): evaluation is greedy by default (argmax a_d, tanh(mean) a_c); codes are
+Choice (the paper is silent): evaluation is greedy by default (argmax a_d, the squashed mean a_c); codes are
 chosen as at training time. Besides the env's per-episode metrics (success, time_to_goal, coverage,
 option use ...) it returns how often each code and option were chosen, and, for envs whose state has
 `agent_pos` and `layout` (the maze), a visitation count per layout cell for heatmaps.
@@ -16,6 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from envs_jax.spec import spec_of
 from tart_jax import ppo, tart
 from tart_jax.config import TrainConfig
 
@@ -28,7 +29,7 @@ def make_evaluate(config: TrainConfig, env, env_params, num_envs: int, determini
     def policy(params, obs, z_past, episode_start, key):
         decision = tart.act(agent, params, obs, z_past, episode_start, key, deterministic)
         code = decision["code_index"] if config.use_vq else None
-        return decision["option"], jnp.tanh(decision["pre_tanh"]), code, decision["z_window"][:, 1:]
+        return decision["option"], decision["continuous"], code, decision["z_window"][:, 1:]
 
     carry = jnp.zeros((num_envs, config.history_len - 1, config.state_dim))
     return make_policy_evaluate(policy, carry, env, env_params, num_envs, config.num_codes if config.use_vq else 0)
@@ -53,7 +54,8 @@ def make_policy_evaluate(policy, policy_carry, env, env_params, num_envs: int, n
         obs, env_state = reset(jax.random.split(reset_key, num_envs), env_params)
         _, _, _, _, _, info_shape = jax.eval_shape(
             step, jax.random.split(key, num_envs), env_state, (jnp.zeros(num_envs, jnp.int32),
-                                                               jnp.zeros((num_envs, ppo.CONTINUOUS_DIM))), env_params
+                                                               jnp.zeros((num_envs, spec_of(env).continuous_dim))),
+            env_params,
         )  # fmt: skip
         metric_names = [name for name, leaf in info_shape.items() if name != "final_obs" and leaf.shape == (num_envs,)]
         has_cells = hasattr(env_state, "agent_pos") and hasattr(env_state, "layout")

@@ -45,12 +45,13 @@ class ResidualBlock(nn.Module):
 
 
 class StateEncoder(nn.Module):
-    """phi: s -> z. A residual conv torso over the local grid plus an MLP over the vector features.
+    """phi: s -> z from the observation fields an env spec declares (envs_jax/spec.py).
 
-    Learn-to-Follow's ResNet encoder (Conv 3x3 to F channels, `num_blocks` residual blocks, ReLU,
-    flatten, Dense) with the vector branch concatenated before the output layer.
-    Input: local float32[..., C, m, m] (channels first, as the env emits), vector float32[..., V].
-    Output: z float32[..., state_dim].
+    Each grid (channels first, float32[..., C, H, W]) goes through Learn-to-Follow's ResNet encoder (Conv 3x3 to
+    F channels, `num_blocks` residual blocks, ReLU, flatten); the vector fields (float32[..., F_i]) are
+    concatenated and go through one Dense + ReLU; everything is concatenated before the output layer.
+    A maze observation (one grid, one vector) gives the same modules, names and parameters as before the spec.
+    Output: z float32[..., state_dim], with the fields' leading axes.
     """
 
     channels: int = 16
@@ -59,15 +60,21 @@ class StateEncoder(nn.Module):
     state_dim: int = 128
 
     @nn.compact
-    def __call__(self, local: jax.Array, vector: jax.Array) -> jax.Array:
-        batch_shape = local.shape[:-3]
-        grid = jnp.moveaxis(local.reshape((-1, *local.shape[-3:])), 1, -1)  # NHWC for flax convs
-        x = nn.Conv(self.channels, (3, 3))(grid)
-        for _ in range(self.num_blocks):
-            x = ResidualBlock(self.channels)(x)
-        x = nn.relu(x).reshape((x.shape[0], -1))
-        v = nn.relu(nn.Dense(self.vector_hidden)(vector.reshape((-1, vector.shape[-1]))))
-        z = nn.relu(nn.Dense(self.state_dim)(jnp.concatenate([x, v], axis=-1)))
+    def __call__(self, grids: Sequence[jax.Array], vectors: Sequence[jax.Array]) -> jax.Array:
+        if not grids and not vectors:
+            raise ValueError("StateEncoder needs at least one grid or vector input")
+        batch_shape = grids[0].shape[:-3] if grids else vectors[0].shape[:-1]
+        parts = []
+        for local in grids:
+            grid = jnp.moveaxis(local.reshape((-1, *local.shape[-3:])), 1, -1)  # NHWC for flax convs
+            x = nn.Conv(self.channels, (3, 3))(grid)
+            for _ in range(self.num_blocks):
+                x = ResidualBlock(self.channels)(x)
+            parts.append(nn.relu(x).reshape((x.shape[0], -1)))
+        if vectors:
+            vector = jnp.concatenate([v.reshape((-1, v.shape[-1])) for v in vectors], axis=-1)
+            parts.append(nn.relu(nn.Dense(self.vector_hidden)(vector)))
+        z = nn.relu(nn.Dense(self.state_dim)(jnp.concatenate(parts, axis=-1)))
         return z.reshape((*batch_shape, self.state_dim))
 
 

@@ -27,10 +27,9 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from tart_jax import distributions, losses, tart
+from envs_jax.spec import spec_of
+from tart_jax import distributions, losses, observations, tart
 from tart_jax.config import TrainConfig
-
-CONTINUOUS_DIM = 2  # a_c in [-1, 1]^2 for every env of this project (maze heading, probes)
 
 
 @struct.dataclass
@@ -98,9 +97,8 @@ def make_loss_fn(config: TrainConfig, agent: tart.Agent, terms: tuple[str, ...] 
         """L_RL: the two clipped PPO terms, the two value losses and the entropy bonuses (Sec. III-D)."""
         transition: Transition = batch["transition"]
         logits = agent.apply(params, z, method=tart.Agent.discrete_logits)
-        discrete = distributions.masked_categorical(logits, transition.obs["action_mask"])
-        mean, log_std = agent.apply(params, z, transition.option, transition.code, method=tart.Agent.continuous_params)
-        continuous = distributions.tanh_normal(mean, log_std)
+        discrete = distributions.masked_categorical(logits, observations.action_mask(agent.spec, transition.obs))
+        continuous = tart.continuous_policy(agent, params, z, transition.option, transition.code)
         value_d, value_c = agent.apply(params, z, transition.option, transition.code, method=tart.Agent.values)
         loss_d, aux_d = losses.ppo_policy_loss(
             discrete.log_prob(transition.option), transition.log_prob_d, _normalize(batch["advantages_d"]),
@@ -195,7 +193,7 @@ def make_parts(config: TrainConfig, env, env_params) -> TrainerParts:
     def env_step(runner: RunnerState, _):
         key, act_key, step_key = jax.random.split(runner.key, 3)
         decision = tart.act(agent, runner.params, runner.obs, runner.z_past, runner.episode_start, act_key)
-        action = (decision["option"], jnp.tanh(decision["pre_tanh"]))
+        action = (decision["option"], decision["continuous"])
         obs, env_state, reward, terminated, truncated, info = step(
             jax.random.split(step_key, config.num_envs), runner.env_state, action, env_params
         )
@@ -206,7 +204,8 @@ def make_parts(config: TrainConfig, env, env_params) -> TrainerParts:
         transition = Transition(
             runner.obs, decision["option"], decision["pre_tanh"], decision["code"], decision["code_index"],
             decision["log_prob_d"], decision["log_prob_c"], decision["value_d"], decision["value_c"],
-            next_value_d, next_value_c, reward, terminated, done, info["success"], info["episode_return"],
+            next_value_d, next_value_c, reward, terminated, done, episode_metric(info, "success"),
+            episode_metric(info, "episode_return"),
         )  # fmt: skip
         runner = runner.replace(env_state=env_state, obs=obs, z_past=z_past, episode_start=done, key=key)
         return runner, transition
@@ -309,6 +308,14 @@ def make_train(config: TrainConfig, env, env_params):
     return parts.init, parts.update_chunk
 
 
+def episode_metric(info: dict, name: str) -> jax.Array:
+    """info[name] (B,) as float32 where the env reports it; else NaN (the training curves then say "not reported"
+    instead of a made-up 0)."""
+    if name in info:
+        return info[name]
+    return jnp.full(info["final_obs"][next(iter(info["final_obs"]))].shape[:1], jnp.nan)
+
+
 def make_agent(config: TrainConfig, env) -> tart.Agent:
     """The Agent module `make_train` builds for `env` (for evaluation and checkpoint restore)."""
-    return tart.Agent(env.num_actions, CONTINUOUS_DIM, config)
+    return tart.Agent(spec_of(env), config)

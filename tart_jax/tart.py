@@ -19,16 +19,24 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from tart_jax import distributions, losses, networks, segments
+from envs_jax.spec import EnvSpec
+from tart_jax import distributions, losses, networks, observations, segments
 from tart_jax.config import TrainConfig
 
 
 class Agent(nn.Module):
     """All trainable modules of TART (or of H-PPO when `config.use_representation` is False)."""
 
-    num_actions: int
-    continuous_dim: int
+    spec: EnvSpec  # what the env declares (envs_jax/spec.py): phi's inputs, the options, a_c's width and box
     config: TrainConfig
+
+    @property
+    def num_actions(self) -> int:
+        return self.spec.num_options
+
+    @property
+    def continuous_dim(self) -> int:
+        return self.spec.continuous_dim
 
     def setup(self):
         c = self.config
@@ -48,7 +56,7 @@ class Agent(nn.Module):
 
     def encode(self, obs: dict) -> jax.Array:
         """z = phi(s): obs with leading axes (...) -> (..., state_dim)."""
-        return self.phi(obs["local"], obs["vector"])
+        return self.phi(*observations.encoder_inputs(self.spec, obs))
 
     def discrete_logits(self, z: jax.Array) -> jax.Array:
         """pi_d's logits (..., num_actions) (mask them with the env's action mask)."""
@@ -136,29 +144,38 @@ def act(
         obs: observation dict with leading axis (B,).
         z_past: (B, K - 1, Z) the z's of the episode's previous K - 1 steps (ignored where episode_start).
         episode_start: (B,) bool, obs is an episode's first: the history repeats its z (as in the loss).
-        deterministic: argmax a_d and tanh(mean) a_c (evaluation) instead of sampling.
+        deterministic: argmax a_d and the squashed mean a_c (evaluation) instead of sampling.
 
     Returns:
-        dict with "z_window" (B, K, Z) (the current z last), "option" (B,) int32, "pre_tanh" (B, D),
+        dict with "z_window" (B, K, Z) (the current z last), "option" (B,) int32, "pre_tanh" (B, D) (the env's
+        a_c is `continuous_policy(...).squash(pre_tanh)`, "continuous" (B, D) holds it),
         "code" (B, code_dim), "code_index" (B,), "log_prob_d", "log_prob_c", "value_d", "value_c" (B,).
     """
     z = agent.apply(params, obs, method=Agent.encode)
     z_past = jnp.where(episode_start[:, None, None], z[:, None], z_past)
     z_window = jnp.concatenate([z_past, z[:, None]], axis=1)
     logits = agent.apply(params, z, method=Agent.discrete_logits)
-    discrete = distributions.masked_categorical(logits, obs["action_mask"])
+    discrete = distributions.masked_categorical(logits, observations.action_mask(agent.spec, obs))
     key_d, key_c = jax.random.split(key)
     option = jnp.argmax(discrete.logits, -1) if deterministic else discrete.sample(seed=key_d)
     option = option.astype(jnp.int32)
     code, code_index = select_code(agent, params, z_window, option)
-    continuous = distributions.tanh_normal(*agent.apply(params, z, option, code, method=Agent.continuous_params))
+    continuous = continuous_policy(agent, params, z, option, code)
     pre_tanh = continuous.mean if deterministic else continuous.sample_pre_tanh(key_c)
     value_d, value_c = agent.apply(params, z, option, code, method=Agent.values)
     return {
-        "z_window": z_window, "option": option, "pre_tanh": pre_tanh, "code": code,
+        "z_window": z_window, "option": option, "pre_tanh": pre_tanh, "continuous": continuous.squash(pre_tanh),
+        "code": code,
         "code_index": code_index, "log_prob_d": discrete.log_prob(option),
         "log_prob_c": continuous.log_prob_pre_tanh(pre_tanh), "value_d": value_d, "value_c": value_c,
     }  # fmt: skip
+
+
+def continuous_policy(agent: Agent, params, z: jax.Array, option: jax.Array, code: jax.Array):
+    """pi_c(. | s, a_d, q) as a TanhNormal onto the env's action box (the spec's continuous bounds)."""
+    mean, log_std = agent.apply(params, z, option, code, method=Agent.continuous_params)
+    bounds = (agent.spec.continuous_low, agent.spec.continuous_high)
+    return distributions.tanh_normal(mean, log_std, bounds=bounds)
 
 
 def bootstrap_values(agent: Agent, params, obs: dict) -> tuple[jax.Array, jax.Array]:

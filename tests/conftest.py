@@ -1,6 +1,9 @@
-"""Test-wide settings: the XLA:CPU flags the entry points use (a user's XLA_FLAGS wins)."""
+"""Test-wide settings: the XLA:CPU flags the entry points use (a user's XLA_FLAGS wins), host devices included:
+the learning tests spread their seeds over them (train_helpers.py)."""
 
 import os
 
 if "XLA_FLAGS" not in os.environ:
-    os.environ["XLA_FLAGS"] = "--xla_cpu_enable_concurrency_optimized_scheduler=false"
+    from experiments import default_xla_flags
+
+    os.environ["XLA_FLAGS"] = default_xla_flags()

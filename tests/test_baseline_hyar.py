@@ -184,7 +184,7 @@ def scheduled_algorithm():
     train = config_for("hppo", **TINY_TRAIN)
     schedule = {"vae_pretrain_steps": PRETRAIN, "vae_every": VAE_EVERY, "policy_delay": DELAY}
     config = offpolicy_config_for("hyar", **{**TINY_OFFPOLICY, **BANDIT_OVERRIDES, **schedule})
-    return hyar.make(train, config, probes.NUM_OPTIONS, 2), config
+    return hyar.make(train, config, probes.HybridBandit.spec), config
 
 
 def scenario(trained, buffer, key):
@@ -216,7 +216,8 @@ def run(learned):
 
 def test_vae_networks_match_a_numpy_forward_with_product_fusion_and_clamps(run):
     _, config = scheduled_algorithm()  # the learner's (trained) VAE: its parameters come with the scenario
-    torso = {"channels": TINY_TRAIN["channels"], "num_blocks": 0, "state_dim": TINY_TRAIN["state_dim"]}
+    torso = {"spec": probes.HybridBandit.spec, "channels": TINY_TRAIN["channels"], "num_blocks": 0,
+             "state_dim": TINY_TRAIN["state_dim"]}  # fmt: skip
     vae = rep.ConditionalVAE(num_options=3, embed_dim=config.embed_dim, latent_dim=config.latent_dim,
                              continuous_dim=2, vector_dim=len(probes.VECTOR_FEATURES), hidden=config.hidden,
                              **torso)  # fmt: skip

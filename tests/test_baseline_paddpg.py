@@ -165,7 +165,7 @@ def test_explore_redraws_scores_with_epsilon_and_adds_parameter_noise():
 
 def test_acting_respects_the_mask_and_records_the_full_vector():
     train = config_for("hppo", channels=4, state_dim=16)
-    algorithm = paddpg.make(train, offpolicy_config_for("paddpg", hidden=16), NUM_OPTIONS, CONTINUOUS_DIM)
+    algorithm = paddpg.make(train, offpolicy_config_for("paddpg", hidden=16), probes.HybridBandit.spec)
     assert algorithm.record_dim == RECORD_DIM
     env, env_params = probes.make_masked_bandit()
     big, _ = jax.jit(jax.vmap(env.reset, (0, None)))(jax.random.split(jax.random.PRNGKey(3), 1024), env_params)

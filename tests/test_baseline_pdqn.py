@@ -19,6 +19,7 @@ from tart_jax.config import config_for
 pytestmark = pytest.mark.timeout(120)
 
 K, C, B = 3, 2, 5  # options, parameter width, batch
+SPEC = probes.HybridBandit.spec  # the probes' observation (random_obs) and action: K options, a_c of width C
 TINY_TRAIN = config_for("hppo", channels=2, state_dim=8, num_blocks=0)
 TINY_OFFPOLICY = {"hidden": 16, "replay_batch": 8, "replay_size": 64}
 
@@ -40,7 +41,7 @@ def random_obs(seed, batch=B):
 def jitted(multipass):
     """(algorithm, config, jitted act, greedy, update), compiled once for the whole module."""
     config = offpolicy_config_for("mpdqn" if multipass else "pdqn", **TINY_OFFPOLICY)
-    algorithm = pdqn.make(TINY_TRAIN, config, K, C, multipass=multipass)
+    algorithm = pdqn.make(TINY_TRAIN, config, SPEC, multipass=multipass)
     return algorithm, config, jax.jit(algorithm.act), jax.jit(algorithm.greedy), jax.jit(algorithm.update)
 
 
@@ -94,7 +95,7 @@ def test_q_loss_matches_numpy_with_masked_next_max():
     def q_of(parameters):  # a linear Q on the flat parameters
         return parameters.reshape(B, -1) @ weight + bias
 
-    loss, predicted = jax.jit(lambda batch, next_q: pdqn.q_loss(q_of, batch, next_q, gamma, K))(batch, next_q)
+    loss, predicted = jax.jit(lambda batch, next_q: pdqn.q_loss(q_of, batch, next_q, gamma, SPEC))(batch, next_q)
 
     expected_loss, expected_predicted = 0.0, []
     for b in range(B):
@@ -157,7 +158,7 @@ def test_q_network_is_torso_mlp_and_multipass_is_k_masked_calls():
     obs = random_obs(0, B)
     rng = np.random.default_rng(0)
     x, other = (jnp.asarray(rng.uniform(-1, 1, (B, K, C)), jnp.float32) for _ in range(2))
-    torso = {"channels": 2, "num_blocks": 0, "state_dim": 8}
+    torso = {"spec": SPEC, "channels": 2, "num_blocks": 0, "state_dim": 8}
     single = pdqn.QNetwork(**torso, hidden=16, multipass=False)
     multi = pdqn.QNetwork(**torso, hidden=16, multipass=True)
     reference = common.TorsoMLP(**torso, features=(16, K))
@@ -197,7 +198,7 @@ def test_multipass_shares_the_state():
 
 @pytest.mark.timeout(60)
 def test_parameter_network_shape_and_small_init():
-    net = pdqn.ParameterNetwork(channels=2, num_blocks=0, state_dim=8, hidden=16, num_options=K, continuous_dim=C)
+    net = pdqn.ParameterNetwork(SPEC, channels=2, num_blocks=0, state_dim=8, hidden=16, num_options=K, continuous_dim=C)
     x = jax.jit(net.apply)(initial_state().x_params, random_obs(3, B))
     assert x.shape == (B, K, C)
     assert float(np.max(np.abs(x))) < 1e-2  # N(0, 1e-4) output layer, zero bias: parameters start near 0

@@ -95,6 +95,32 @@ def test_tanh_normal_density_integrates_to_one(mean, std):
     assert np.trapezoid(density_on_grid(mean, std), GRID) == pytest.approx(gaussian_mass_on_grid(mean, std), abs=1e-4)
 
 
+@pytest.mark.parametrize("mean, std", TANH_PARAMETERS)
+def test_tanh_normal_on_a_box_integrates_to_one_and_lands_in_it(mean, std):
+    # a in [0, 1] (the air combat's stick box): a = 0.5 + 0.5 tanh(u), so p(a) = 2 p_tanh(2a - 1)
+    dist = tanh_normal(jnp.full((1,), mean), jnp.full((1,), math.log(std)), bounds=((0.0,), (1.0,)))
+    box = (GRID + 1.0) / 2.0
+    density = np.exp(np.asarray(jax.jit(dist.log_prob)(box[:, None].astype(np.float32)), np.float64))
+    assert np.trapezoid(density, box) == pytest.approx(gaussian_mass_on_grid(mean, std), abs=1e-4)
+    interior = np.abs(GRID) < 0.9  # away from the bounds, where float32 rounding of a moves the steep density
+    np.testing.assert_allclose(density[interior], 2.0 * density_on_grid(mean, std)[interior], rtol=1e-3)
+    samples = np.asarray(dist.sample(jax.random.key(3)))
+    pre_tanh = dist.sample_pre_tanh(jax.random.key(3))
+    np.testing.assert_allclose(samples, 0.5 + 0.5 * np.tanh(np.asarray(pre_tanh)), atol=1e-7)
+    assert float(dist.mode()[0]) == pytest.approx(0.5 + 0.5 * math.tanh(mean), abs=1e-6)
+    unbounded = tanh_normal(jnp.full((1,), mean), jnp.full((1,), math.log(std)))
+    u = jnp.linspace(-3.0, 3.0, 7)[:, None]
+    np.testing.assert_allclose(dist.log_prob_pre_tanh(u), unbounded.log_prob_pre_tanh(u) - math.log(0.5), atol=1e-6)
+
+
+def test_tanh_normal_on_minus_one_one_bounds_is_the_plain_tanh():
+    plain = tanh_normal(jnp.array([0.3, -0.2]), jnp.array([-1.0, 0.5]))
+    boxed = tanh_normal(jnp.array([0.3, -0.2]), jnp.array([-1.0, 0.5]), bounds=((-1.0, -1.0), (1.0, 1.0)))
+    assert boxed.center is None and boxed.half_width is None  # the same formulas, bit for bit
+    u = jnp.linspace(-4.0, 4.0, 9)[:, None] * jnp.ones(2)
+    np.testing.assert_array_equal(boxed.log_prob_pre_tanh(u), plain.log_prob_pre_tanh(u))
+
+
 def test_tanh_normal_2d_density_is_product_of_1d_densities():
     mean, log_std = np.array([0.4, -2.0], np.float32), np.array([-0.5, 0.3], np.float32)
     actions = jax.random.uniform(jax.random.key(1), (1000, 2), minval=-0.999, maxval=0.999)

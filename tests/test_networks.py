@@ -28,17 +28,30 @@ def test_state_encoder_on_maze_observations_keeps_leading_axes():
     encoder = networks.StateEncoder(channels=8, num_blocks=1, state_dim=32)
     local = jnp.stack([obs["local"], obs["local"]])  # (2, 6, 2, 11, 11): time x batch
     vector = jnp.stack([obs["vector"], obs["vector"]])
-    variables = encoder.init(jax.random.PRNGKey(0), local, vector)
-    z = encoder.apply(variables, local, vector)
+    variables = encoder.init(jax.random.PRNGKey(0), (local,), (vector,))
+    z = encoder.apply(variables, (local,), (vector,))
     assert z.shape == (2, 6, 32) and bool(jnp.isfinite(z).all())
     np.testing.assert_allclose(z[0], z[1], rtol=1e-6)
+
+
+def test_state_encoder_from_vectors_alone_and_from_two_grids():
+    vectors = (jnp.ones((3, 5, 7)), jnp.zeros((3, 5, 2)))  # two vector fields, concatenated into one MLP input
+    encoder = networks.StateEncoder(channels=4, num_blocks=0, state_dim=16)
+    variables = encoder.init(jax.random.PRNGKey(0), (), vectors)
+    assert encoder.apply(variables, (), vectors).shape == (3, 5, 16)
+    assert set(variables["params"]) == {"Dense_0", "Dense_1"}  # no conv torso without a grid
+    assert variables["params"]["Dense_0"]["kernel"].shape == (9, encoder.vector_hidden)
+    grids = (jnp.ones((6, 2, 5, 5)), jnp.ones((6, 3, 4, 4)))
+    variables = encoder.init(jax.random.PRNGKey(0), grids, ())
+    assert encoder.apply(variables, grids, ()).shape == (6, 16)
+    assert {"Conv_0", "Conv_1", "Dense_0"} == set(variables["params"])  # one conv torso per grid, no vector MLP
 
 
 def test_learn_to_follow_sized_encoder_has_about_five_million_parameters():
     # Learn-to-Follow's Follower: 64 channels, 8 residual blocks, a 512-wide dense layer (~5M with its GRU)
     obs = maze_batch(1)
     encoder = networks.StateEncoder(channels=64, num_blocks=8, state_dim=512)
-    variables = jax.eval_shape(encoder.init, jax.random.PRNGKey(0), obs["local"], obs["vector"])
+    variables = jax.eval_shape(encoder.init, jax.random.PRNGKey(0), (obs["local"],), (obs["vector"],))
     assert 4.5e6 < count(variables) < 5.5e6
 
 

@@ -82,7 +82,7 @@ def counting_algorithm(record_dim=3, warmup_steps=0):
         return {"updates": jnp.int32(0), "reward_seen": jnp.float32(0.0)}
 
     def act(state, obs, key, progress):
-        mask = common.action_mask(obs, 3)
+        mask = obs["action_mask"]
         option = common.epsilon_greedy(key, jnp.zeros(mask.shape[0], jnp.int32), mask, jnp.float32(1.0))
         continuous = jax.random.uniform(key, (mask.shape[0], 2), minval=-1, maxval=1)
         return Decision(option, continuous, jnp.full((mask.shape[0], record_dim), progress))

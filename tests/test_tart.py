@@ -7,7 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from train_helpers import train
+from train_helpers import LEARNING_PASSES, LEARNING_SEEDS, passing, train, train_seeds
 
 import envs_jax.maze as maze
 from envs_jax import probes
@@ -59,6 +59,19 @@ def test_solves_the_two_step_probe_whose_a_c_depends_on_the_earlier_a_d(algo):
     config = config_for(algo, num_envs=64, rollout_steps=16, updates_per_chunk=10, learning_rate=1e-3, history_len=2)
     _, metrics = train(env, params, config, chunks=3)
     assert metrics["episode_return"][-5:].mean() >= 0.8, metrics["episode_return"]
+
+
+@pytest.mark.parametrize("algo", ["tart", "hppo"])
+def test_solves_the_vector_only_box_bandit_from_the_spec_alone(algo):
+    """One vector field, no grid, no mask, a_c in [0, 1]^4 (probes.BoxBandit): the encoder and the squashing come
+    from the env's spec. Every option pays at its own a_c, so an a_c ignoring a_d returns <= 1/4; random play
+    0.029. Mean return of the last 5 updates (81,920 env steps), seeds 0-5, one per host device, 2-core AMD EPYC:
+    tart 0.972 0.987 0.985 0.949 0.849 0.960 (at 51,200 steps seed 3 was still at 0.625), hppo BOX_HPPO."""
+    env, params = probes.make_box_bandit()
+    config = config_for(algo, num_envs=64, rollout_steps=16, updates_per_chunk=10, learning_rate=1e-3, history_len=1)
+    _, metrics = train_seeds(env, params, config, LEARNING_SEEDS, chunks=8)
+    count, message = passing(metrics["episode_return"][:, -5:].mean(1), 0.8)
+    assert count >= LEARNING_PASSES, message
 
 
 def test_the_stored_code_and_log_probs_are_reproduced_by_the_loss(easy_rollouts):

@@ -16,6 +16,7 @@ import numpy as np
 from envs_jax.core import Environment
 from envs_jax.maze import dynamics, planner, tables
 from envs_jax.maze.types import BOOST, NOOP, NUM_OPTIONS, PENETRATION, EnvParams, EnvState
+from envs_jax.spec import GRID, MASK, VECTOR, EnvSpec, ObsField
 
 VECTOR_FEATURES = (
     "waypoint_dx",  # active waypoint minus agent, in heading axes (+x = col + 1, +y = row - 1)
@@ -75,6 +76,18 @@ class MazeEnv(Environment):
     @property
     def num_actions(self) -> int:
         return NUM_OPTIONS
+
+    @property
+    def spec(self) -> EnvSpec:
+        """What the learners build from (envs_jax/spec.py): the egocentric grid, the vector features, the mask,
+        and the heading a_c in [-1, 1]^2; HyAR predicts the change of the vector features."""
+        m = self.obs_size
+        return EnvSpec(
+            observation=(ObsField("local", (2, m, m), GRID), ObsField("vector", (len(VECTOR_FEATURES),), VECTOR),
+                         ObsField("action_mask", (NUM_OPTIONS,), MASK)),
+            num_options=NUM_OPTIONS, continuous_dim=2, continuous_low=-1.0, continuous_high=1.0,
+            dynamics_features="vector",
+        )  # fmt: skip
 
     def observation_space(self, params: EnvParams) -> gymnasium.spaces.Dict:
         m = self.obs_size

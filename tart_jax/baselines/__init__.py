@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import importlib
 
+from envs_jax.spec import spec_of
 from tart_jax.baselines.common import Algorithm
 from tart_jax.baselines.config import OFF_POLICY_ALGORITHMS, OffPolicyConfig, offpolicy_config_for
 from tart_jax.config import TrainConfig
@@ -23,14 +24,12 @@ _MODULES = {
 
 
 def make_algorithm(algo: str, train_config: TrainConfig, config: OffPolicyConfig, env) -> Algorithm:
-    """The `Algorithm` of `algo` for `env` (its number of options and the width of a_c)."""
-    from tart_jax.baselines.offpolicy import env_continuous_dim
-
+    """The `Algorithm` of `algo` for `env`, built from its spec (envs_jax/spec.py)."""
     if algo not in _MODULES:
         raise ValueError(f"unknown off-policy algo {algo!r}; choose one of {list(OFF_POLICY_ALGORITHMS)}")
     module, kwargs = _MODULES[algo]
     make = importlib.import_module(module).make
-    return make(train_config, config, env.num_actions, env_continuous_dim(env), **kwargs)
+    return make(train_config, config, spec_of(env), **kwargs)
 
 
 __all__ = ["OFF_POLICY_ALGORITHMS", "Algorithm", "OffPolicyConfig", "make_algorithm", "offpolicy_config_for"]

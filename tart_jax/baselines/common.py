@@ -3,7 +3,8 @@ networks, inverting gradients, exploration schedules, masked epsilon-greedy choi
 target, per-option parameters, and the state torso (the same `StateEncoder` TART uses).
 
 An algorithm is four pure functions (`Algorithm`); `offpolicy.make_train` runs any of them on any env of the
-functional contract. The hybrid action of the maze and the probes is (a_d in {0, .., A-1}, a_c in [-1, 1]^C);
+functional contract. Inside every baseline the hybrid action is (a_d in {0, .., A-1}, a_c in [-1, 1]^C); the loop
+maps a_c onto the env's declared box (EnvSpec.continuous_low / high) when it steps the env;
 the parameterized-action methods (P-DQN, MP-DQN, PADDPG) give every option its own parameter vector
 x_k in [-1, 1]^C and execute x_{a_d} (the maze shares one heading slot, so "the executed option's parameters"
 are a_c itself).
@@ -19,9 +20,11 @@ import jax
 import jax.numpy as jnp
 import optax
 
+from envs_jax.spec import EnvSpec
+from tart_jax import observations
 from tart_jax.networks import MLP, StateEncoder
 
-Obs = Any  # the env's observation pytree; "action_mask" bool (..., A) is read where present
+Obs = Any  # the env's observation dict, read through its EnvSpec (tart_jax.observations)
 
 
 class Decision(NamedTuple):
@@ -69,9 +72,10 @@ class Algorithm(NamedTuple):
 
 
 class Torso(nn.Module):
-    """The state torso every baseline shares with TART: `StateEncoder` (conv over the local grid + vector
-    MLP -> z), then ReLU."""
+    """The state torso every baseline shares with TART: `StateEncoder` over the fields the env's spec declares
+    (a conv torso per grid, an MLP over the vectors -> z), then ReLU."""
 
+    spec: EnvSpec
     channels: int
     num_blocks: int
     state_dim: int
@@ -79,12 +83,13 @@ class Torso(nn.Module):
     @nn.compact
     def __call__(self, obs: Obs) -> jax.Array:
         encoder = StateEncoder(channels=self.channels, num_blocks=self.num_blocks, state_dim=self.state_dim)
-        return nn.relu(encoder(obs["local"], obs["vector"]))
+        return nn.relu(encoder(*observations.encoder_inputs(self.spec, obs)))
 
 
 class TorsoMLP(nn.Module):
     """Torso -> concat(extra inputs) -> MLP: the body of every actor and critic of the baselines."""
 
+    spec: EnvSpec
     channels: int
     num_blocks: int
     state_dim: int
@@ -92,16 +97,8 @@ class TorsoMLP(nn.Module):
 
     @nn.compact
     def __call__(self, obs: Obs, *extra: jax.Array) -> jax.Array:
-        z = Torso(self.channels, self.num_blocks, self.state_dim)(obs)
+        z = Torso(self.spec, self.channels, self.num_blocks, self.state_dim)(obs)
         return MLP(self.features)(jnp.concatenate([z, *extra], axis=-1))
-
-
-def action_mask(obs: Obs, num_options: int) -> jax.Array:
-    """(B, A) bool: the env's mask if it publishes one, else every option allowed."""
-    if isinstance(obs, dict) and "action_mask" in obs:
-        return obs["action_mask"]
-    batch = jax.tree.leaves(obs)[0].shape[0]
-    return jnp.ones((batch, num_options), bool)
 
 
 def masked_argmax(values: jax.Array, mask: jax.Array) -> jax.Array:

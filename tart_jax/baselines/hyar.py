@@ -44,6 +44,8 @@ import jax
 import jax.numpy as jnp
 import optax
 
+from envs_jax.spec import EnvSpec
+from tart_jax import observations
 from tart_jax.baselines import common, replay
 from tart_jax.baselines import hyar_vae as rep
 from tart_jax.baselines.config import OffPolicyConfig
@@ -60,6 +62,7 @@ TD3_METRICS = ("loss_critic", "loss_actor", "q_mean", "target_mean", *RELABEL_ME
 class Actor(nn.Module):
     """obs -> (e^ + a) (B, embed_dim + latent_dim) in [-1, 1] (tanh heads, reference Actor)."""
 
+    spec: EnvSpec
     channels: int
     num_blocks: int
     state_dim: int
@@ -69,7 +72,7 @@ class Actor(nn.Module):
     @nn.compact
     def __call__(self, obs: common.Obs) -> jax.Array:
         body = common.TorsoMLP(
-            self.channels, self.num_blocks, self.state_dim, (self.hidden, self.hidden, self.action_dim)
+            self.spec, self.channels, self.num_blocks, self.state_dim, (self.hidden, self.hidden, self.action_dim)
         )
         return jnp.tanh(body(obs))
 
@@ -77,6 +80,7 @@ class Actor(nn.Module):
 class TwinCritic(nn.Module):
     """(obs, latent action (B, R)) -> (Q1 (B,), Q2 (B,)): two separate networks (reference Critic)."""
 
+    spec: EnvSpec
     channels: int
     num_blocks: int
     state_dim: int
@@ -84,8 +88,8 @@ class TwinCritic(nn.Module):
 
     def setup(self):
         features = (self.hidden, self.hidden, 1)
-        self.first_net = common.TorsoMLP(self.channels, self.num_blocks, self.state_dim, features)
-        self.second_net = common.TorsoMLP(self.channels, self.num_blocks, self.state_dim, features)
+        self.first_net = common.TorsoMLP(self.spec, self.channels, self.num_blocks, self.state_dim, features)
+        self.second_net = common.TorsoMLP(self.spec, self.channels, self.num_blocks, self.state_dim, features)
 
     def first(self, obs: common.Obs, action: jax.Array) -> jax.Array:
         return self.first_net(obs, action)[..., 0]
@@ -149,9 +153,11 @@ def latent_actor_loss(actor_params, actor: Actor, critic: TwinCritic, critic_par
     return common.inverted_actor_loss(lambda a: critic.apply(critic_params, obs, a, method=TwinCritic.first), outputs)
 
 
-def make(train: TrainConfig, offpolicy: OffPolicyConfig, num_options: int, continuous_dim: int) -> common.Algorithm:
-    """HyAR as an `Algorithm` for K = num_options options and a_c of width C = continuous_dim."""
-    torso = {"channels": train.channels, "num_blocks": train.num_blocks, "state_dim": train.state_dim}
+def make(train: TrainConfig, offpolicy: OffPolicyConfig, spec: EnvSpec) -> common.Algorithm:
+    """HyAR as an `Algorithm` for the env's `spec`: K options, a_c of width C, the dynamics target of its
+    `dynamics_features` field."""
+    num_options, continuous_dim = spec.num_options, spec.continuous_dim
+    torso = {"spec": spec, "channels": train.channels, "num_blocks": train.num_blocks, "state_dim": train.state_dim}
     embed_dim, latent_dim = offpolicy.embed_dim, offpolicy.latent_dim
     record_dim = embed_dim + latent_dim
     actor = Actor(**torso, hidden=offpolicy.hidden, action_dim=record_dim)
@@ -164,17 +170,15 @@ def make(train: TrainConfig, offpolicy: OffPolicyConfig, num_options: int, conti
     weights = (offpolicy.dynamics_weight, offpolicy.parameter_weight, offpolicy.kl_weight)
     pretrain = offpolicy.vae_pretrain_steps
 
-    def vae_for(obs) -> rep.ConditionalVAE:
-        # the dynamics head's width is the observation's, known only from an observation
-        return rep.ConditionalVAE(num_options, embed_dim, latent_dim, continuous_dim, obs["vector"].shape[-1],
-                                  offpolicy.hidden, **torso)  # fmt: skip
+    vae = rep.ConditionalVAE(num_options, embed_dim, latent_dim, continuous_dim, spec.dynamics_field.shape[0],
+                             offpolicy.hidden, **torso)  # fmt: skip
 
     def init(key: jax.Array, obs_example: common.Obs) -> HyARState:
         actor_key, critic_key, vae_key = jax.random.split(key, 3)
         obs = jax.tree.map(lambda x: jnp.asarray(x)[None], obs_example)
         actor_params = actor.init(actor_key, obs)
         critic_params = critic.init(critic_key, obs, jnp.zeros((1, record_dim)))
-        vae_params = vae_for(obs).init(vae_key, obs, jnp.zeros(1, jnp.int32), jnp.zeros((1, continuous_dim)))
+        vae_params = vae.init(vae_key, obs, jnp.zeros(1, jnp.int32), jnp.zeros((1, continuous_dim)))
         return HyARState(
             actor=actor_params, critic=critic_params, vae=vae_params, target_actor=actor_params,
             target_critic=critic_params, actor_optimizer=actor_optimizer.init(actor_params),
@@ -198,7 +202,7 @@ def make(train: TrainConfig, offpolicy: OffPolicyConfig, num_options: int, conti
         return rep.to_policy(rep.sample_latent(key, mean, log_std), state.lsc_low, state.lsc_high)
 
     def act(state: HyARState, obs: common.Obs, key: jax.Array, progress: jax.Array) -> common.Decision:
-        vae, mask = vae_for(obs), common.action_mask(obs, num_options)
+        mask = observations.action_mask(spec, obs)
         features = vae.apply(state.vae, obs, method=vae.state_features)
 
         def explore(key):
@@ -218,15 +222,14 @@ def make(train: TrainConfig, offpolicy: OffPolicyConfig, num_options: int, conti
         return jax.lax.cond(state.steps < pretrain, collect, explore, key)
 
     def greedy(state: HyARState, obs: common.Obs) -> tuple[jax.Array, jax.Array]:
-        vae = vae_for(obs)
         features = vae.apply(state.vae, obs, method=vae.state_features)
-        return decode(state, vae, features, actor.apply(state.actor, obs), common.action_mask(obs, num_options))
+        return decode(state, vae, features, actor.apply(state.actor, obs), observations.action_mask(spec, obs))
 
     def vae_step(state: HyARState, buffer: replay.ReplayBuffer, key: jax.Array):
         sample_key, latent_key = jax.random.split(key)
         batch = replay.sample(buffer, sample_key, offpolicy.vae_batch)
         grad_fn = jax.value_and_grad(rep.vae_loss, has_aux=True)
-        (loss, terms), grads = grad_fn(state.vae, vae_for(batch.obs), batch, latent_key, weights)
+        (loss, terms), grads = grad_fn(state.vae, vae, batch, latent_key, weights)
         updates, opt_state = vae_optimizer.update(grads, state.vae_optimizer, state.vae)
         state = state._replace(vae=optax.apply_updates(state.vae, updates), vae_optimizer=opt_state)
         return state, {"loss_vae": loss, **terms}
@@ -235,7 +238,7 @@ def make(train: TrainConfig, offpolicy: OffPolicyConfig, num_options: int, conti
         """The LSC box and the mean dynamics loss from `lsc_samples` encoded replay rows (reference get_c_rate)."""
         sample_key, latent_key = jax.random.split(key)
         batch = replay.sample(buffer, sample_key, offpolicy.lsc_samples)
-        out = rep.reconstruct(state.vae, vae_for(batch.obs), batch, latent_key)
+        out = rep.reconstruct(state.vae, vae, batch, latent_key)
         low, high = rep.lsc_box(out["latent"], offpolicy.lsc_percentile)
         dynamics_loss = jnp.mean((out["predicted"] - out["delta"]) ** 2)
         return state._replace(lsc_low=low, lsc_high=high, dynamics_loss=dynamics_loss)
@@ -243,17 +246,17 @@ def make(train: TrainConfig, offpolicy: OffPolicyConfig, num_options: int, conti
     def relabel(state: HyARState, batch: common.Transition, key: jax.Array):
         """The batch's records after the reference's relabelling, and the fractions relabelled."""
         noise_key, latent_key = jax.random.split(key)
-        vae = vae_for(batch.obs)
         features = vae.apply(state.vae, batch.obs, method=vae.state_features)
         table = vae.apply(state.vae, method=vae.table)
         latent = rep.to_latent(batch.record[:, embed_dim:], state.lsc_low, state.lsc_high)
         _, predicted = vae.apply(state.vae, features, table[batch.option], latent, method=vae.decode)
-        delta = rep.dynamics_target(batch.obs["vector"], batch.next_obs["vector"])
+        delta = rep.dynamics_target(observations.dynamics_features(spec, batch.obs),
+                                    observations.dynamics_features(spec, batch.next_obs))  # fmt: skip
         error = jnp.mean((predicted - delta) ** 2, axis=-1)
         reencoded = represent(state, vae, features, batch.option, batch.continuous, latent_key)
         embed_noise = jnp.clip(RELABEL_NOISE * jax.random.normal(noise_key, (error.shape[0], embed_dim)),
                                -offpolicy.noise_clip, offpolicy.noise_clip)  # fmt: skip
-        mask = common.action_mask(batch.obs, num_options)
+        mask = observations.action_mask(spec, batch.obs)
         record, stale_embedding, stale_latent = relabel_records(
             batch.record, batch.option, mask, table, error, state.dynamics_loss, reencoded, embed_noise
         )

@@ -14,9 +14,10 @@ VAE's own parameters, trained by L only: the reference feeds the raw state into 
 a TorsoMLP, which would put an MLP before the fusion) is the closest stand-in for a grid observation; a torso of
 its own keeps TD3's gradients from moving the decoder's input, which would change how stored latents decode.
 
-The dynamics target ds is the change of the observation's "vector" features, halved: those features lie in
-[-1, 1] in every env here (the maze's Box(-1, 1), the probes' [0, 1]), so (s' - s) / 2 lies in the tanh head's
-[-1, 1] (the reference wraps its envs in ScaledStateWrapper for the same reason).
+The dynamics target ds is the change of the vector field the env's spec names `dynamics_features` (the maze's
+and the probes' vector features), halved: those features lie in [-1, 1] in every env here (the maze's Box(-1, 1), the
+probes' [0, 1]), so (s' - s) / 2 lies in the tanh head's [-1, 1] (the reference wraps its envs in
+ScaledStateWrapper for the same reason).
 """
 
 from __future__ import annotations
@@ -26,6 +27,8 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from envs_jax.spec import EnvSpec
+from tart_jax import observations
 from tart_jax.baselines import common
 from tart_jax.networks import MLP
 
@@ -44,14 +47,15 @@ class ConditionalVAE(nn.Module):
     embed_dim: int
     latent_dim: int
     continuous_dim: int
-    vector_dim: int  # V, the width of obs["vector"]: the dynamics head predicts its change
+    vector_dim: int  # V, the width of the spec's dynamics_features field: the dynamics head predicts its change
     hidden: int
+    spec: EnvSpec
     channels: int
     num_blocks: int
     state_dim: int
 
     def setup(self):
-        self.torso = common.Torso(self.channels, self.num_blocks, self.state_dim)
+        self.torso = common.Torso(self.spec, self.channels, self.num_blocks, self.state_dim)
         # reference: torch.rand(K, d1) * 2 - 1, "don't initialize near the extremes" of tanh
         uniform = nn.initializers.uniform(scale=2.0)
         self.embeddings = self.param("embeddings", lambda *a: uniform(*a) - 1.0, (self.num_options, self.embed_dim))
@@ -101,7 +105,7 @@ def gaussian_kl(mean: jax.Array, log_std: jax.Array) -> jax.Array:
 
 
 def dynamics_target(vector: jax.Array, next_vector: jax.Array) -> jax.Array:
-    """ds = (s' - s) * DELTA_SCALE of the "vector" features (B, V) -> (B, V) in [-1, 1]."""
+    """ds = (s' - s) * DELTA_SCALE of the dynamics features (EnvSpec.dynamics_features) (B, V) -> (B, V) in [-1, 1]."""
     return (next_vector - vector) * DELTA_SCALE
 
 
@@ -135,7 +139,9 @@ def reconstruct(params, vae: ConditionalVAE, batch: common.Transition, key: jax.
     mean, log_std = vae.apply(params, features, embedding, batch.continuous, method=vae.encode)
     latent = sample_latent(key, mean, log_std)
     reconstruction, predicted = vae.apply(params, features, embedding, latent, method=vae.decode)
-    delta = dynamics_target(batch.obs["vector"], batch.next_obs["vector"])
+    delta = dynamics_target(
+        observations.dynamics_features(vae.spec, batch.obs), observations.dynamics_features(vae.spec, batch.next_obs)
+    )
     return {"reconstruction": reconstruction, "predicted": predicted, "mean": mean, "log_std": log_std,
             "latent": latent, "delta": delta}  # fmt: skip
 

@@ -17,6 +17,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from envs_jax.spec import EnvSpec, spec_of
 from tart_jax import evaluate as evaluation
 from tart_jax.baselines import replay
 from tart_jax.baselines.common import Algorithm, Transition
@@ -57,6 +58,7 @@ def make_train(algorithm: Algorithm, train_config: TrainConfig, config: OffPolic
 
     reset = jax.vmap(env.reset, (0, None))
     step = jax.vmap(env.step, (0, 0, 0, None))
+    spec = spec_of(env)
 
     def init(key: jax.Array) -> OffPolicyState:
         agent_key, env_key, key = jax.random.split(key, 3)
@@ -64,7 +66,7 @@ def make_train(algorithm: Algorithm, train_config: TrainConfig, config: OffPolic
         one_obs = jax.tree.map(lambda x: x[0], obs)
         agent = algorithm.init(agent_key, one_obs)
         example = Transition(
-            obs=one_obs, option=jnp.int32(0), continuous=jnp.zeros(env_continuous_dim(env), jnp.float32),
+            obs=one_obs, option=jnp.int32(0), continuous=jnp.zeros(spec.continuous_dim, jnp.float32),
             record=jnp.zeros(algorithm.record_dim, jnp.float32), reward=jnp.float32(0.0), next_obs=one_obs,
             terminated=jnp.float32(0.0),
         )  # fmt: skip
@@ -75,8 +77,9 @@ def make_train(algorithm: Algorithm, train_config: TrainConfig, config: OffPolic
     def env_step(state: OffPolicyState, _):
         act_key, step_key, key = jax.random.split(state.key, 3)
         decision = algorithm.act(state.params, state.obs, act_key, exploration_progress(state.env_steps))
+        action = (decision.option, to_env_box(spec, decision.continuous))
         obs, env_state, reward, terminated, truncated, info = step(
-            jax.random.split(step_key, num_envs), state.env_state, (decision.option, decision.continuous), env_params
+            jax.random.split(step_key, num_envs), state.env_state, action, env_params
         )
         transition = Transition(
             obs=state.obs, option=decision.option, continuous=decision.continuous, record=decision.record,
@@ -146,17 +149,21 @@ def exploration_start(warmup_steps: int, config: OffPolicyConfig, steps_per_upda
     return (first_learning_update + warmup_updates - 1) * steps_per_update
 
 
-def env_continuous_dim(env) -> int:
-    """C, the width of a_c (the maze's and the probes' heading: 2)."""
-    return int(getattr(env, "continuous_dim", 2))
+def to_env_box(spec: EnvSpec, continuous: jax.Array) -> jax.Array:
+    """The baselines' a_c in [-1, 1]^C mapped affinely onto the env's declared box (unchanged for [-1, 1]^C)."""
+    if all(low == -1.0 and high == 1.0 for low, high in zip(spec.continuous_low, spec.continuous_high, strict=True)):
+        return continuous
+    center = jnp.asarray(spec.continuous_center, continuous.dtype)
+    return center + jnp.asarray(spec.continuous_half_width, continuous.dtype) * continuous
 
 
 def make_evaluate(algorithm: Algorithm, env, env_params, num_envs: int):
     """The shared evaluation protocol (`tart_jax.evaluate`) with the algorithm's greedy policy:
     evaluate(agent_state, key) -> {"episode": {metric: (num_envs,)}, "option_counts", "visits" (maze)}."""
+    spec = spec_of(env)
 
     def policy(agent, obs, memory, episode_start, key):
         option, continuous = algorithm.greedy(agent, obs)
-        return option, continuous, None, memory
+        return option, to_env_box(spec, continuous), None, memory
 
     return evaluation.make_policy_evaluate(policy, jnp.zeros((num_envs, 0)), env, env_params, num_envs)

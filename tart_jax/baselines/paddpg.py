@@ -36,6 +36,8 @@ import jax
 import jax.numpy as jnp
 import optax
 
+from envs_jax.spec import EnvSpec
+from tart_jax import observations
 from tart_jax.baselines import common, replay
 from tart_jax.baselines.config import OffPolicyConfig
 from tart_jax.config import TrainConfig
@@ -175,12 +177,14 @@ def learn(state: PADDPGState, batch: common.Transition, networks: Networks, offp
     return new_state, metrics
 
 
-def make(train: TrainConfig, offpolicy: OffPolicyConfig, num_options: int, continuous_dim: int) -> common.Algorithm:
-    """PADDPG as an `Algorithm` for K = num_options options, each with C = continuous_dim parameters."""
+def make(train: TrainConfig, offpolicy: OffPolicyConfig, spec: EnvSpec) -> common.Algorithm:
+    """PADDPG as an `Algorithm` for the env's `spec`: K options, each with C = continuous_dim parameters."""
+    num_options, continuous_dim = spec.num_options, spec.continuous_dim
     record_dim = num_options * (1 + continuous_dim)
     widths = (offpolicy.hidden, offpolicy.hidden // 2)  # the reference's [256, 128] at hidden = 256
-    actor = Actor(common.TorsoMLP(train.channels, train.num_blocks, train.state_dim, widths), record_dim)
-    critic = Critic(common.TorsoMLP(train.channels, train.num_blocks, train.state_dim, (*widths, 1)))
+    torso = (spec, train.channels, train.num_blocks, train.state_dim)
+    actor = Actor(common.TorsoMLP(*torso, widths), record_dim)
+    critic = Critic(common.TorsoMLP(*torso, (*widths, 1)))
     networks = Networks(
         actor=actor,
         critic=critic,
@@ -207,11 +211,11 @@ def make(train: TrainConfig, offpolicy: OffPolicyConfig, num_options: int, conti
         epsilon = common.linear_schedule(offpolicy.epsilon_start, offpolicy.epsilon_end, progress)
         noise = common.linear_schedule(offpolicy.noise_start, offpolicy.noise_end, progress)
         record = explore(key, actor.apply(state.actor, obs), num_options, epsilon, noise)
-        option, continuous = execute(record, common.action_mask(obs, num_options))
+        option, continuous = execute(record, observations.action_mask(spec, obs))
         return common.Decision(option, continuous, record)
 
     def greedy(state: PADDPGState, obs: common.Obs) -> tuple[jax.Array, jax.Array]:
-        return execute(actor.apply(state.actor, obs), common.action_mask(obs, num_options))
+        return execute(actor.apply(state.actor, obs), observations.action_mask(spec, obs))
 
     def update(state: PADDPGState, buffer: replay.ReplayBuffer, key: jax.Array) -> tuple[PADDPGState, dict]:
         return learn(state, replay.sample(buffer, key, offpolicy.replay_batch), networks, offpolicy, train.gamma)

@@ -35,6 +35,8 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
+from envs_jax.spec import EnvSpec
+from tart_jax import observations
 from tart_jax.baselines import common, replay
 from tart_jax.baselines.config import OffPolicyConfig
 from tart_jax.config import TrainConfig
@@ -46,6 +48,7 @@ OUTPUT_INIT_STD = 1e-4  # x_theta's output-layer init (reference `output_layer_i
 class ParameterNetwork(nn.Module):
     """x_theta(s): obs (B, ...) -> all K parameter vectors (B, K, C), unbounded (inverting gradients bound them)."""
 
+    spec: EnvSpec
     channels: int
     num_blocks: int
     state_dim: int
@@ -55,7 +58,7 @@ class ParameterNetwork(nn.Module):
 
     @nn.compact
     def __call__(self, obs: common.Obs) -> jax.Array:
-        h = nn.relu(common.TorsoMLP(self.channels, self.num_blocks, self.state_dim, (self.hidden,))(obs))
+        h = nn.relu(common.TorsoMLP(self.spec, self.channels, self.num_blocks, self.state_dim, (self.hidden,))(obs))
         size = self.num_options * self.continuous_dim
         x = nn.Dense(size, kernel_init=nn.initializers.normal(OUTPUT_INIT_STD), bias_init=nn.initializers.zeros)(h)
         return x.reshape((*x.shape[:-1], self.num_options, self.continuous_dim))
@@ -69,6 +72,7 @@ class QNetwork(nn.Module):
     running the conv torso K times on copies of the observation.
     """
 
+    spec: EnvSpec
     channels: int
     num_blocks: int
     state_dim: int
@@ -78,7 +82,7 @@ class QNetwork(nn.Module):
     @nn.compact
     def __call__(self, obs: common.Obs, parameters: jax.Array) -> jax.Array:
         batch, num_options, continuous_dim = parameters.shape
-        z = common.Torso(self.channels, self.num_blocks, self.state_dim)(obs)  # (B, Z)
+        z = common.Torso(self.spec, self.channels, self.num_blocks, self.state_dim)(obs)  # (B, Z)
         mlp = MLP((self.hidden, num_options))
         if not self.multipass:
             return mlp(jnp.concatenate([z, parameters.reshape(batch, -1)], axis=-1))
@@ -105,15 +109,17 @@ class PDQNState:
     steps: jax.Array  # int32: learning steps taken
 
 
-def q_loss(q_of, batch: common.Transition, next_q: jax.Array, gamma: float, num_options: int):
+def q_loss(q_of, batch: common.Transition, next_q: jax.Array, gamma: float, spec: EnvSpec):
     """Xiong et al.'s Q loss (Algorithm 1; MSE as the reference's `F.mse_loss`, with target networks): between
     Q(s, x_stored)_k of the executed option k and y = r + gamma (1 - terminated) max_{k' allowed at s'}
     Q'(s', x'(s'))_{k'}.
 
     q_of(parameters (B, K, C)) -> Q (B, K) of the online network at batch.obs; next_q (B, K): the target
-    networks' Q at batch.next_obs. Returns (loss, (B,) predicted Q of the executed option).
+    networks' Q at batch.next_obs; spec: the env's (its options and mask). Returns (loss, (B,) predicted Q of the
+    executed option).
     """
-    next_mask = common.action_mask(batch.next_obs, num_options)
+    num_options = spec.num_options
+    next_mask = observations.action_mask(spec, batch.next_obs)
     # a row with no allowed option (never in our envs, NoOp is always allowed) bootstraps 0 rather than -inf
     next_value = jnp.where(next_mask.any(-1), common.masked_max(next_q, next_mask), 0.0)
     target = common.td_target(batch.reward, batch.terminated, next_value, gamma)
@@ -131,11 +137,13 @@ def parameter_loss(q_of, parameters: jax.Array) -> jax.Array:
     return common.inverted_actor_loss(lambda x: jnp.sum(q_of(x)), parameters)
 
 
-def make(train_config: TrainConfig, offpolicy_config: OffPolicyConfig, num_options: int, continuous_dim: int,
-         multipass: bool = False) -> common.Algorithm:  # fmt: skip
-    """P-DQN (multipass False) or MP-DQN (True) as an `Algorithm`; record = all K parameter vectors (K * C)."""
+def make(train_config: TrainConfig, offpolicy_config: OffPolicyConfig, spec: EnvSpec, multipass: bool = False
+         ) -> common.Algorithm:  # fmt: skip
+    """P-DQN (multipass False) or MP-DQN (True) as an `Algorithm` for the env's `spec`; record = all K parameter
+    vectors (K * C)."""
     config = offpolicy_config
-    torso = {"channels": train_config.channels, "num_blocks": train_config.num_blocks,
+    num_options, continuous_dim = spec.num_options, spec.continuous_dim
+    torso = {"spec": spec, "channels": train_config.channels, "num_blocks": train_config.num_blocks,
              "state_dim": train_config.state_dim, "hidden": config.hidden}  # fmt: skip
     parameter_net = ParameterNetwork(**torso, num_options=num_options, continuous_dim=continuous_dim)
     q_net = QNetwork(**torso, multipass=multipass)
@@ -155,7 +163,7 @@ def make(train_config: TrainConfig, offpolicy_config: OffPolicyConfig, num_optio
         """(option (B,), all parameters (B, K, C)): argmax over the allowed options of Q(s, x_theta(s))."""
         parameters = parameter_net.apply(state.x_params, obs)
         q = q_net.apply(state.q_params, obs, parameters)
-        return common.masked_argmax(q, common.action_mask(obs, num_options)), parameters
+        return common.masked_argmax(q, observations.action_mask(spec, obs)), parameters
 
     def greedy(state: PDQNState, obs):
         option, parameters = greedy_of(state, obs)
@@ -164,7 +172,7 @@ def make(train_config: TrainConfig, offpolicy_config: OffPolicyConfig, num_optio
     def act(state: PDQNState, obs, key: jax.Array, progress: jax.Array) -> common.Decision:
         greedy_option, parameters = greedy_of(state, obs)
         option_key, explore_key, uniform_key = jax.random.split(key, 3)
-        mask = common.action_mask(obs, num_options)
+        mask = observations.action_mask(spec, obs)
         # epsilon 1: a uniform choice among the allowed options (common.epsilon_greedy does not say which rows
         # explored, and P-DQN's random branch replaces the parameters too, so the coin is drawn here)
         random_option = common.epsilon_greedy(option_key, greedy_option, mask, jnp.float32(1.0))
@@ -182,7 +190,7 @@ def make(train_config: TrainConfig, offpolicy_config: OffPolicyConfig, num_optio
         next_q = q_net.apply(state.q_target, batch.next_obs, next_parameters)
 
         def critic_loss(q_params):
-            return q_loss(partial(q_net.apply, q_params, batch.obs), batch, next_q, train_config.gamma, num_options)
+            return q_loss(partial(q_net.apply, q_params, batch.obs), batch, next_q, train_config.gamma, spec)
 
         (loss_q, predicted), q_grads = jax.value_and_grad(critic_loss, has_aux=True)(state.q_params)
         q_updates, q_opt = q_optimizer.update(q_grads, state.q_opt, state.q_params)
