@@ -44,8 +44,9 @@ def test_unknown_algo_and_field_are_named():
 def test_hppo_solves_the_hybrid_bandit():
     """Random play returns 0.043 (probes.py); the optimum is 1.0. At learning_rate 1e-3 every seed reached ~0.99
     by update 14, and then some collapsed (seeds 0 and 1: 0.65 and 0.35 by update 30; not investigated here, a
-    candidate is the advantage normalization of near-constant returns), so the test runs the trainer's default 3e-4 for 30 updates: mean return of
-    the last 5 updates, seeds 0-5, one per host device, 2-core AMD EPYC: 0.99 0.99 1.00 0.99 0.99 0.99."""
+    candidate is the advantage normalization of near-constant returns), so the test runs the trainer's default
+    3e-4 for 30 updates: mean return of the last 5 updates, seeds 0-5, one per host device, 2-core AMD EPYC:
+    0.99 0.99 1.00 0.99 0.99 0.99."""
     env, params = probes.make_hybrid_bandit()
     config = config_for("hppo", num_envs=64, rollout_steps=16, updates_per_chunk=10)
     _, metrics = train_seeds(env, params, config, LEARNING_SEEDS, chunks=3)
