@@ -55,7 +55,34 @@ class Transition:
 
 
 @struct.dataclass
+class Learner:
+    """What learning changes: the agent's params, the optimizer state and the update count (warm-up included)."""
+
+    params: dict
+    opt_state: optax.OptState
+    update: jax.Array  # int32
+
+
+@struct.dataclass
+class RolloutCarry:
+    """What one rollout hands the next, apart from the env: the current observation, the K - 1 z's of the context,
+    the episode-start flags, the last K - 1 observations (and their episode ends) that rebuild the first contexts
+    of the next rollout in the loss, and the PRNG key chain. The key lives here, not in `Learner`, because the
+    rollout and the epochs draw from one chain (decide splits it per step, learn per update): both drivers then
+    draw the same keys, and the on-device numbers are those of the trainer before the split."""
+
+    obs: dict  # (B, ...)
+    z_past: jax.Array  # (B, K - 1, Z)
+    episode_start: jax.Array  # (B,) bool
+    obs_history: dict  # (K - 1, B, ...)
+    done_history: jax.Array  # (K - 1, B) bool
+    key: jax.Array
+
+
+@struct.dataclass
 class RunnerState:
+    """Driver 1's state: a `Learner`, a `RolloutCarry` and the env state, flat (the `learner` and `carry` views)."""
+
     params: dict
     opt_state: optax.OptState
     env_state: object
@@ -66,6 +93,22 @@ class RunnerState:
     done_history: jax.Array  # (K - 1, B) bool their episode ends (True before the first rollout)
     key: jax.Array
     update: jax.Array  # int32: updates done (warm-up included)
+
+    @property
+    def learner(self) -> Learner:
+        return Learner(self.params, self.opt_state, self.update)
+
+    @property
+    def carry(self) -> RolloutCarry:
+        return RolloutCarry(self.obs, self.z_past, self.episode_start, self.obs_history, self.done_history, self.key)
+
+    @classmethod
+    def of(cls, learner: Learner, carry: RolloutCarry, env_state) -> RunnerState:
+        return cls(
+            params=learner.params, opt_state=learner.opt_state, env_state=env_state, obs=carry.obs,
+            z_past=carry.z_past, episode_start=carry.episode_start, obs_history=carry.obs_history,
+            done_history=carry.done_history, key=carry.key, update=learner.update,
+        )  # fmt: skip
 
 
 def continuous_next_values(trajectory: Transition) -> jax.Array:
@@ -161,6 +204,14 @@ class TrainerParts(NamedTuple):
     optimize: Callable  # (RunnerState, data) -> (params, opt_state, metrics, key): the epochs of fused steps
     finish_update: Callable  # (RunnerState, Transition, params, opt_state, key) -> RunnerState
     update_chunk: Callable  # RunnerState -> (RunnerState, metrics (updates_per_chunk,))
+    # the pieces both drivers share (driver 1 composes them inside update_chunk, tart_jax.host_driver on the host)
+    start: Callable  # key -> (init_key, reset_key, key): the keys of init, in driver 1's order
+    init_from_obs: Callable  # (init_key, key, obs (B, ...)) -> (Learner, RolloutCarry)
+    decide: Callable  # (params, RolloutCarry) -> (RolloutCarry, decision dict, step_key)
+    record: (
+        Callable  # (params, RolloutCarry, decision, obs, reward, terminated, truncated, info) -> (carry, Transition)
+    )
+    learn: Callable  # (Learner, RolloutCarry, Transition (T, B)) -> (Learner, RolloutCarry, metrics)
 
 
 def make_parts(config: TrainConfig, env, env_params) -> TrainerParts:
@@ -173,42 +224,57 @@ def make_parts(config: TrainConfig, env, env_params) -> TrainerParts:
     step = jax.vmap(env.step, (0, 0, 0, None))
     loss_fn = make_loss_fn(config, agent)
 
-    def init(key: jax.Array) -> RunnerState:
+    def start(key: jax.Array):
         key, init_key, reset_key = jax.random.split(key, 3)
-        obs, env_state = reset(jax.random.split(reset_key, config.num_envs), env_params)
+        return init_key, reset_key, key
+
+    def init_from_obs(init_key: jax.Array, key: jax.Array, obs: dict) -> tuple[Learner, RolloutCarry]:
         params = agent.init(init_key, obs)
-        return RunnerState(
-            params=params,
-            opt_state=optimizer.init(params),
-            env_state=env_state,
+        carry = RolloutCarry(
             obs=obs,
             z_past=jnp.zeros((config.num_envs, k - 1, config.state_dim)),
             episode_start=jnp.ones((config.num_envs,), bool),
             obs_history=jax.tree.map(lambda x: jnp.repeat(x[None], k - 1, axis=0), obs),
             done_history=jnp.ones((k - 1, config.num_envs), bool),
             key=key,
-            update=jnp.int32(0),
         )
+        return Learner(params, optimizer.init(params), jnp.int32(0)), carry
 
-    def env_step(runner: RunnerState, _):
-        key, act_key, step_key = jax.random.split(runner.key, 3)
-        decision = tart.act(agent, runner.params, runner.obs, runner.z_past, runner.episode_start, act_key)
-        action = (decision["option"], decision["continuous"])
-        obs, env_state, reward, terminated, truncated, info = step(
-            jax.random.split(step_key, config.num_envs), runner.env_state, action, env_params
-        )
-        z_past = decision["z_window"][:, 1:]
+    def init(key: jax.Array) -> RunnerState:
+        init_key, reset_key, key = start(key)
+        obs, env_state = reset(jax.random.split(reset_key, config.num_envs), env_params)
+        return RunnerState.of(*init_from_obs(init_key, key, obs), env_state)
+
+    def decide(params, carry: RolloutCarry):
+        """One decision of every env (`tart.act`): the carry with its key advanced, the decision (its
+        "continuous" is the env's a_c, in the spec's box) and the key of the env step."""
+        key, act_key, step_key = jax.random.split(carry.key, 3)
+        decision = tart.act(agent, params, carry.obs, carry.z_past, carry.episode_start, act_key)
+        return carry.replace(key=key), decision, step_key
+
+    def record(params, carry: RolloutCarry, decision: dict, obs, reward, terminated, truncated, info: dict):
+        """The step's Transition and the context update: obs, the K - 1 z's and the episode starts move on.
+        info["final_obs"] is the finished episode's last observation (auto-reset contract of envs_jax.core)."""
         # bootstrap from the finished episode's last observation (only termination zeroes it, in gae)
-        next_value_d, next_value_c = tart.bootstrap_values(agent, runner.params, info["final_obs"])
+        next_value_d, next_value_c = tart.bootstrap_values(agent, params, info["final_obs"])
         done = terminated | truncated
         transition = Transition(
-            runner.obs, decision["option"], decision["pre_tanh"], decision["code"], decision["code_index"],
+            carry.obs, decision["option"], decision["pre_tanh"], decision["code"], decision["code_index"],
             decision["log_prob_d"], decision["log_prob_c"], decision["value_d"], decision["value_c"],
             next_value_d, next_value_c, reward, terminated, done, episode_metric(info, "success"),
             episode_metric(info, "episode_return"),
         )  # fmt: skip
-        runner = runner.replace(env_state=env_state, obs=obs, z_past=z_past, episode_start=done, key=key)
-        return runner, transition
+        carry = carry.replace(obs=obs, z_past=decision["z_window"][:, 1:], episode_start=done)
+        return carry, transition
+
+    def env_step(runner: RunnerState, _):
+        carry, decision, step_key = decide(runner.params, runner.carry)
+        action = (decision["option"], decision["continuous"])
+        obs, env_state, reward, terminated, truncated, info = step(
+            jax.random.split(step_key, config.num_envs), runner.env_state, action, env_params
+        )
+        carry, transition = record(runner.params, carry, decision, obs, reward, terminated, truncated, info)
+        return RunnerState.of(runner.learner, carry, env_state), transition
 
     def minibatch_step(carry, inputs):
         params, opt_state, rl_weight = carry
@@ -274,11 +340,19 @@ def make_parts(config: TrainConfig, env, env_params) -> TrainerParts:
             update=runner.update + 1,
         )
 
-    def update(runner: RunnerState, _):
-        runner, trajectory = jax.lax.scan(env_step, runner, None, length=config.rollout_steps)  # (T, B, ...)
+    def learn(learner: Learner, carry: RolloutCarry, trajectory: Transition):
+        """After a rollout of T steps: GAE per head, the fused Eq. (10) epochs, the carry of the last K - 1
+        observations into the next rollout; metrics of the update and of the rollout's episodes."""
+        runner = RunnerState.of(learner, carry, None)
         params, opt_state, metrics, key = optimize(runner, prepare_data(runner, trajectory))
         metrics |= rollout_metrics(trajectory)
-        return finish_update(runner, trajectory, params, opt_state, key), metrics
+        runner = finish_update(runner, trajectory, params, opt_state, key)
+        return runner.learner, runner.carry, metrics
+
+    def update(runner: RunnerState, _):
+        runner, trajectory = jax.lax.scan(env_step, runner, None, length=config.rollout_steps)  # (T, B, ...)
+        learner, carry, metrics = learn(runner.learner, runner.carry, trajectory)
+        return RunnerState.of(learner, carry, runner.env_state), metrics
 
     def rollout_metrics(trajectory: Transition) -> dict:
         ended = trajectory.done.astype(jnp.float32)
@@ -299,7 +373,10 @@ def make_parts(config: TrainConfig, env, env_params) -> TrainerParts:
         """`updates_per_chunk` updates; metrics stacked (updates_per_chunk,)."""
         return jax.lax.scan(update, runner, None, length=config.updates_per_chunk)
 
-    return TrainerParts(agent, optimizer, loss_fn, init, env_step, prepare_data, optimize, finish_update, update_chunk)
+    return TrainerParts(
+        agent, optimizer, loss_fn, init, env_step, prepare_data, optimize, finish_update, update_chunk, start,
+        init_from_obs, decide, record, learn,
+    )  # fmt: skip
 
 
 def make_train(config: TrainConfig, env, env_params):

@@ -1,0 +1,61 @@
+"""Driver 2 (tart_jax.host_driver): the JAX maze presented as a numpy host env and trained from a Python loop gives
+the on-device driver's numbers on the same seed."""
+
+from __future__ import annotations
+
+import jax
+import numpy as np
+import pytest
+from train_helpers import train
+
+import envs_jax.maze as maze
+from envs_jax.host import JaxEnvOnHost
+from tart_jax import ppo
+from tart_jax.config import config_for
+from tart_jax.host_driver import make_host_train
+
+pytestmark = pytest.mark.timeout(600)
+SMALL = dict(num_envs=16, rollout_steps=8, updates_per_chunk=4, num_epochs=2, num_minibatches=2, warmup_updates=1)
+
+
+@pytest.mark.parametrize("algo", ["tart", "hppo"])
+def test_host_driver_on_the_maze_gives_the_device_driver_metrics(algo):
+    env, params = maze.make("easy")
+    config = config_for(algo, **SMALL)
+    device_state, device_metrics = train(env, params, config, seed=3)
+    init, update = make_host_train(config, JaxEnvOnHost(env, params, config.num_envs))
+    learner, carry = init(jax.random.PRNGKey(3))
+    history = []
+    for _ in range(config.updates_per_chunk):
+        learner, carry, metrics = update(learner, carry)
+        history.append(jax.device_get(metrics))
+    host_metrics = {name: np.stack([m[name] for m in history]) for name in history[0]}
+    assert set(host_metrics) == set(device_metrics)
+    # the same keys, episodes and losses: on the 2-core AMD EPYC of development every metric was bitwise equal
+    # (TART, 4 updates); separately jitted steps are not bound to round like the fused scan on every CPU, hence
+    # the tolerance
+    for name, values in device_metrics.items():
+        np.testing.assert_allclose(host_metrics[name], values, rtol=1e-4, atol=1e-5, err_msg=name)
+    np.testing.assert_array_equal(host_metrics["episodes"], device_metrics["episodes"])
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5), learner.params,
+                 device_state.params)  # fmt: skip
+
+
+def test_a_restarted_env_is_cut_as_a_truncation_and_a_wrong_batch_is_named():
+    env, params = maze.make("easy")
+    config = config_for("hppo", num_envs=4, rollout_steps=4, updates_per_chunk=1, num_epochs=1, num_minibatches=1)
+    with pytest.raises(ValueError, match="the host env has 8 envs, config.num_envs is 4"):
+        make_host_train(config, JaxEnvOnHost(env, params, 8))
+
+    class Restarting(JaxEnvOnHost):
+        def step(self, key, action):
+            obs, reward, terminated, truncated, info = super().step(key, action)
+            return obs, reward, terminated, truncated, info | {"restarted": np.array([True, False, False, False])}
+
+    init, update = make_host_train(config, Restarting(env, params, 4))
+    learner, carry = init(jax.random.PRNGKey(0))
+    learner, carry, metrics = update(learner, carry)
+    assert np.asarray(carry.episode_start).tolist() == [True, False, False, False]
+    assert float(metrics["episodes"]) >= config.rollout_steps  # env 0 ended every step
+    assert int(learner.update) == 1 and np.isfinite(float(metrics["loss_total"]))
+    assert isinstance(learner, ppo.Learner)
