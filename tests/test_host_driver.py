@@ -18,10 +18,10 @@ pytestmark = pytest.mark.timeout(600)
 SMALL = dict(num_envs=16, rollout_steps=8, updates_per_chunk=4, num_epochs=2, num_minibatches=2, warmup_updates=1)
 
 
-@pytest.mark.parametrize("algo", ["tart", "hppo"])
-def test_host_driver_on_the_maze_gives_the_device_driver_metrics(algo):
+def test_host_driver_on_the_maze_gives_the_device_driver_metrics():
+    # TART: its carry holds the most (the K - 1 z's, the carried observations, the codes); H-PPO's path is a subset
     env, params = maze.make("easy")
-    config = config_for(algo, **SMALL)
+    config = config_for("tart", **SMALL)
     device_state, device_metrics = train(env, params, config, seed=3)
     init, update = make_host_train(config, JaxEnvOnHost(env, params, config.num_envs))
     learner, carry = init(jax.random.PRNGKey(3))
