@@ -8,7 +8,7 @@ exposes `env.spec`, an `EnvSpec`. The learners build everything from it and from
 - the action mask: the `MASK` field, bool (num_options,), True where an option may be chosen (an env with
   no mask field allows every option);
 - the continuous action: a_c of width `continuous_dim` in the box [continuous_low, continuous_high];
-  the policies squash to it (tart_jax.distributions.BoundedTanhNormal), the off-policy baselines rescale
+  the policies squash to it (tart_jax.distributions.tanh_normal's bounds), the off-policy baselines rescale
   their [-1, 1] outputs onto it;
 - `dynamics_features`: the VECTOR field whose change HyAR's VAE predicts (features in [-1, 1]).
 
@@ -112,6 +112,11 @@ class EnvSpec:
         if name is None:
             raise ValueError("this env has no vector field for HyAR's dynamics target (EnvSpec.dynamics_features)")
         return next(field for field in self.vectors if field.name == name)
+
+    @property
+    def unit_box(self) -> bool:
+        """a_c's box is [-1, 1]^C, where squashing and rescaling are the identity maps."""
+        return set(self.continuous_low) == {-1.0} and set(self.continuous_high) == {1.0}
 
     @property
     def continuous_center(self) -> tuple[float, ...]:

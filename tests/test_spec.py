@@ -41,6 +41,7 @@ def test_the_box_bandit_declares_a_vector_only_observation_without_mask_and_a_un
     assert [f.kind for f in spec.observation] == [VECTOR] and spec.mask is None
     assert spec.continuous_low == (0.0,) * 4 and spec.continuous_high == (1.0,) * 4
     assert spec.continuous_center == (0.5,) * 4 and spec.continuous_half_width == (0.5,) * 4
+    assert not spec.unit_box and maze.make("easy")[0].spec.unit_box
     assert spec.dynamics_field.name == "features"  # the first vector field when none is named
 
 

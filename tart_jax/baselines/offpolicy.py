@@ -151,7 +151,7 @@ def exploration_start(warmup_steps: int, config: OffPolicyConfig, steps_per_upda
 
 def to_env_box(spec: EnvSpec, continuous: jax.Array) -> jax.Array:
     """The baselines' a_c in [-1, 1]^C mapped affinely onto the env's declared box (unchanged for [-1, 1]^C)."""
-    if all(low == -1.0 and high == 1.0 for low, high in zip(spec.continuous_low, spec.continuous_high, strict=True)):
+    if spec.unit_box:
         return continuous
     center = jnp.asarray(spec.continuous_center, continuous.dtype)
     return center + jnp.asarray(spec.continuous_half_width, continuous.dtype) * continuous
