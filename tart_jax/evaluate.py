@@ -24,6 +24,13 @@ from tart_jax.config import TrainConfig
 def make_evaluate(config: TrainConfig, env, env_params, num_envs: int, deterministic: bool = True):
     """evaluate(params, key) -> {"episode": {metric: (num_envs,)}, "code_counts": (M,), "option_counts": (A,),
     "visits": (L, H, W) int32 (maze only)}; see the module docstring."""
+    policy, carry = tart_policy(config, env, num_envs, deterministic)
+    return make_policy_evaluate(policy, carry, env, env_params, num_envs, config.num_codes if config.use_vq else 0)
+
+
+def tart_policy(config: TrainConfig, env, num_envs: int, deterministic: bool = True):
+    """(policy, its initial carry) of the trainer's agent on `env`, in the form `make_policy_evaluate` and
+    `evaluate_on_host` take: the carry is the last K - 1 z's of every env."""
     agent = ppo.make_agent(config, env)
 
     def policy(params, obs, z_past, episode_start, key):
@@ -31,8 +38,7 @@ def make_evaluate(config: TrainConfig, env, env_params, num_envs: int, determini
         code = decision["code_index"] if config.use_vq else None
         return decision["option"], decision["continuous"], code, decision["z_window"][:, 1:]
 
-    carry = jnp.zeros((num_envs, config.history_len - 1, config.state_dim))
-    return make_policy_evaluate(policy, carry, env, env_params, num_envs, config.num_codes if config.use_vq else 0)
+    return policy, jnp.zeros((num_envs, config.history_len - 1, config.state_dim))
 
 
 def make_policy_evaluate(policy, policy_carry, env, env_params, num_envs: int, num_codes: int = 0):
@@ -112,3 +118,63 @@ def summarize(result: dict) -> dict:
         summary["code_perplexity"] = float(np.exp(entropy))
         summary["dead_codes"] = float(np.sum(codes == 0))
     return summary
+
+
+def evaluate_on_host(policy, policy_carry, host_env, params, key: jax.Array, episodes_per_env: int = 1,
+                     max_steps: int = 100_000, num_codes: int = 0) -> dict:  # fmt: skip
+    """The evaluation protocol on a host env (tart_jax.host_driver's contract), in a Python loop.
+
+    Every env of `host_env` (a separate evaluation pool, seeded apart from training's: sims.aircombat.host_env.
+    evaluation_seed) plays until it has finished `episodes_per_env` episodes with `policy` (the form of
+    `make_policy_evaluate`; jitted here). An episode cut by a worker restart is not counted. Returns
+    {"episodes": [the env's end-of-episode dict, in env order], "episode": {numeric metric: (E,) array},
+    "option_counts": (A,), "code_counts": (M,) when num_codes > 0}. The dicts are info["episodes"]'s where the
+    env reports them (the air-combat pool: success, tte, spe, ...), else the per-env metrics of info.
+    """
+    if episodes_per_env < 1:
+        raise ValueError(f"episodes_per_env must be >= 1, got {episodes_per_env}")
+    policy = jax.jit(policy)
+    num_envs = host_env.num_envs
+    reset_key, key = jax.random.split(key)
+    obs = host_env.reset(np.asarray(jax.random.split(reset_key, num_envs)))
+    memory, episode_start = policy_carry, np.ones(num_envs, bool)
+    finished: list[list[dict]] = [[] for _ in range(num_envs)]
+    option_counts = np.zeros(host_env.spec.num_options)
+    code_counts = np.zeros(num_codes)
+    for _ in range(max_steps):
+        key, act_key, step_key = jax.random.split(key, 3)
+        option, continuous, code, memory = policy(params, obs, memory, episode_start, act_key)
+        option, continuous = jax.device_get((option, continuous))
+        counting = np.array([len(episodes) < episodes_per_env for episodes in finished])
+        option_counts += np.bincount(option[counting], minlength=len(option_counts))
+        if num_codes:
+            code_counts += np.bincount(np.asarray(code)[counting], minlength=num_codes)
+        obs, _, terminated, truncated, info = host_env.step(np.asarray(jax.random.split(step_key, num_envs)),
+                                                            (option, continuous))  # fmt: skip
+        done = np.asarray(terminated) | np.asarray(truncated)
+        restarted = np.asarray(info.get("restarted", np.zeros(num_envs, bool)))
+        if "episodes" in info:
+            ended = list(info["episodes"])
+        else:
+            names = [name for name, value in info.items() if name != "final_obs" and np.shape(value) == (num_envs,)]
+            ended = [(i, {name: info[name][i].item() for name in names}) for i in np.flatnonzero(done & ~restarted)]
+        for index, episode in ended:
+            if not restarted[index] and len(finished[index]) < episodes_per_env:
+                finished[index].append(episode)
+        episode_start = done | restarted
+        if min(map(len, finished)) >= episodes_per_env:
+            break
+    else:
+        short = sum(len(episodes) < episodes_per_env for episodes in finished)
+        raise RuntimeError(f"evaluate_on_host: {short} of {num_envs} envs did not finish {episodes_per_env} "
+                           f"episode(s) within max_steps = {max_steps}")  # fmt: skip
+    episodes = [episode for env_episodes in finished for episode in env_episodes]
+    numeric = [name for name, value in episodes[0].items() if isinstance(value, bool | int | float | np.number)]
+    result = {
+        "episodes": episodes,
+        "episode": {name: np.array([float(episode[name]) for episode in episodes]) for name in numeric},
+        "option_counts": option_counts,
+    }
+    if num_codes:
+        result["code_counts"] = code_counts
+    return result

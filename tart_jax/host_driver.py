@@ -1,56 +1,139 @@
 """Driver 2: the PPO trainer (TART, its ablations, H-PPO) stepped from the host, for envs that are not JAX.
 
-`make_host_train(config, host_env)` returns `init(key) -> (Learner, RolloutCarry)` and
-`update(learner, carry) -> (learner, carry, metrics)`. One update is a Python loop of `rollout_steps` steps:
-the jitted `decide` (tart.act on the whole batch), the host env's step on numpy actions, the jitted `record`
-(the Transition and the context update), and then the same jitted `learn` as driver 1 (ppo.make_parts: GAE per
-head, the fused Eq. (10) epochs, the carry update). Both drivers call the same three functions, so on the same
-env and seed they compute the same update (tests/test_host_driver.py).
+`make_host_train(config, host_env, num_seeds=None)` returns `init(key) -> (Learner, RolloutCarry)`,
+`update(learner, carry) -> (learner, carry, metrics)` and `resume(carry) -> carry`. One update is a Python loop
+of `rollout_steps` steps: the jitted `decide` (tart.act on the whole batch), the host env's step on numpy
+actions, the jitted `record` (the Transition and the context update), and then the same jitted `learn` as
+driver 1 (ppo.make_parts: GAE per head, the fused Eq. (10) epochs, the carry update). Both drivers call the same
+three functions, so on the same env and seed they compute the same update (tests/test_host_driver.py).
 
-The host env contract (`envs_jax.host.JaxEnvOnHost` keeps it for a JAX env; the air-combat pool's adapter is the
-next step): `spec` (an EnvSpec), `num_envs`, `reset(key) -> obs` and `step(key, (a_d, a_c)) -> (obs, reward,
-terminated, truncated, info)`, numpy with the batch axis first, auto-reset, info["final_obs"] the finished
-episodes' last observations, per-env metrics ("success", "episode_return") where the env reports them, and
-optionally info["restarted"] (bool (B,)): an env whose worker was restarted is cut there as a truncation, which
-also resets its context. The key is the one driver 1 would split for that step; an env with its own seeding may
-ignore it.
+Seeds: with `num_seeds=S` the host env holds S * B envs (B = config.num_envs), seed s owning envs s*B .. s*B +
+B - 1; every array's batch axis is reshaped to (S, B) for the learner, which is vmapped over seeds, and `init`
+takes S keys. One pool then steps every seed's envs at once, the policy runs once per step for all of them.
+
+The host env contract (`envs_jax.host.JaxEnvOnHost` keeps it for a JAX env, `sims.aircombat.host_env.
+PoolHostEnv` for the air-combat pool): `spec` (an EnvSpec), `num_envs`, `reset(keys) -> obs` and
+`step(keys, (a_d, a_c)) -> (obs, reward, terminated, truncated, info)`, numpy with the batch axis first,
+auto-reset in the same step, info["final_obs"] the finished episodes' last observations, per-env metrics
+("success", "episode_return") where the env reports them, and optionally info["restarted"] (bool (N,)): an env
+whose worker was restarted is cut there as a truncation, which also resets its context. `keys` (N, 2) are the
+PRNG keys driver 1 would give each env at that step; an env with its own seeding may ignore them.
+
+Resume (checkpoints): the learner and the carry are saved (experiments.checkpointing flattens them); a host env
+cannot be saved, so on resume `resume(carry)` resets it and starts every env's context afresh (its first
+observation, episode starts, no carried history). Training continues from the saved learner and key chain;
+the episodes in flight at the save are lost.
 """
 
 from __future__ import annotations
+
+from collections.abc import Callable
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from envs_jax.spec import MASK
 from tart_jax import ppo
 from tart_jax.config import TrainConfig
 
 INFO_ARRAYS = ("success", "episode_return")  # the per-env metrics `record` reads, besides final_obs
 
 
-def make_host_train(config: TrainConfig, host_env):
-    """(init, update) of the host driver on `host_env` (module docstring); validates the config first."""
-    if host_env.num_envs != config.num_envs:
-        raise ValueError(f"the host env has {host_env.num_envs} envs, config.num_envs is {config.num_envs}")
+class HostTrainer(NamedTuple):
+    init: Callable  # key (or (S,) keys) -> (Learner, RolloutCarry)
+    update: Callable  # (Learner, RolloutCarry) -> (Learner, RolloutCarry, metrics)
+    resume: Callable  # RolloutCarry -> RolloutCarry with the host env reset (module docstring)
+    template: Callable  # () -> the (Learner, RolloutCarry) shapes and dtypes, for restoring a checkpoint
+
+
+class SeedBatch:
+    """The reshapes between the host env's flat batch (S * B, ...) and the learner's (B, ...) or (S, B, ...)."""
+
+    def __init__(self, num_seeds: int | None, num_envs: int):
+        self.num_seeds, self.num_envs = num_seeds, num_envs
+        self.total = (num_seeds or 1) * num_envs
+        self.map = (lambda f, *a, **kw: f) if num_seeds is None else jax.vmap  # vmap over the seed axis when seeded
+
+    def to_learner(self, tree):
+        if self.num_seeds is None:
+            return tree
+        return jax.tree.map(lambda x: np.reshape(x, (self.num_seeds, self.num_envs, *np.shape(x)[1:])), tree)
+
+    def to_env(self, tree):
+        if self.num_seeds is None:
+            return tree
+        return jax.tree.map(lambda x: np.reshape(x, (self.total, *np.shape(x)[2:])), tree)
+
+    def env_keys(self, keys: jax.Array) -> np.ndarray:
+        """Per-env keys (S * B, 2) from per-seed keys: env b of seed s gets split(keys[s], B)[b], as in driver 1."""
+        split = self.map(lambda key: jax.random.split(key, self.num_envs))
+        return self.to_env(jax.device_get(split(keys)))
+
+
+def make_host_train(config: TrainConfig, host_env, num_seeds: int | None = None) -> HostTrainer:
+    """(init, update, resume) of the host driver on `host_env` (module docstring); validates the config first."""
+    batch = SeedBatch(num_seeds, config.num_envs)
+    if num_seeds is not None and num_seeds < 1:
+        raise ValueError(f"num_seeds must be >= 1 or None, got {num_seeds}")
+    if host_env.num_envs != batch.total:
+        seeds = "" if num_seeds is None else f" = {num_seeds} seeds x {config.num_envs}"
+        raise ValueError(f"the host env has {host_env.num_envs} envs, the learner needs {batch.total}{seeds} "
+                         f"(config.num_envs is {config.num_envs})")  # fmt: skip
     parts = ppo.make_parts(config, host_env, None)
-    decide, record, learn = jax.jit(parts.decide), jax.jit(parts.record), jax.jit(parts.learn)
-    init_from_obs = jax.jit(parts.init_from_obs)
-    stack = jax.jit(lambda transitions: jax.tree.map(lambda *xs: jnp.stack(xs), *transitions))
+    seed_map = batch.map
+    decide, record = jax.jit(seed_map(parts.decide)), jax.jit(seed_map(parts.record))
+    # the stacked rollout is (T, B) per seed: (S, T, B) with the seed axis first
+    learn = jax.jit(seed_map(parts.learn))
+    init_from_obs, start = jax.jit(seed_map(parts.init_from_obs)), jax.jit(seed_map(parts.start))
+    time_axis = 0 if num_seeds is None else 1
+    stack = jax.jit(lambda transitions: jax.tree.map(lambda *xs: jnp.stack(xs, axis=time_axis), *transitions))
+    fresh = jax.jit(seed_map(lambda carry, obs: fresh_carry(config, carry, obs)))
 
     def init(key: jax.Array) -> tuple[ppo.Learner, ppo.RolloutCarry]:
-        init_key, reset_key, key = parts.start(key)
-        return init_from_obs(init_key, key, host_env.reset(reset_key))
+        init_key, reset_key, key = start(key)
+        return init_from_obs(init_key, key, batch.to_learner(host_env.reset(batch.env_keys(reset_key))))
 
     def update(learner: ppo.Learner, carry: ppo.RolloutCarry):
         transitions = []
         for _ in range(config.rollout_steps):
             carry, decision, step_key = decide(learner.params, carry)
-            action = jax.device_get((decision["option"], decision["continuous"]))
-            obs, reward, terminated, truncated, info = host_env.step(step_key, action)
+            action = batch.to_env(jax.device_get((decision["option"], decision["continuous"])))
+            obs, reward, terminated, truncated, info = host_env.step(batch.env_keys(step_key), action)
             truncated = np.asarray(truncated) | np.asarray(info.get("restarted", False))
             info = {"final_obs": info["final_obs"], **{name: info[name] for name in INFO_ARRAYS if name in info}}
-            carry, transition = record(learner.params, carry, decision, obs, reward, terminated, truncated, info)
+            step = batch.to_learner((obs, reward, terminated, truncated, info))
+            carry, transition = record(learner.params, carry, decision, *step)
             transitions.append(transition)
         return learn(learner, carry, stack(transitions))
 
-    return init, update
+    def resume(carry: ppo.RolloutCarry) -> ppo.RolloutCarry:
+        reset_key = jax.device_get(seed_map(lambda key: jax.random.fold_in(key, RESUME_STREAM))(carry.key))
+        return fresh(carry, batch.to_learner(host_env.reset(batch.env_keys(reset_key))))
+
+    def template():
+        spec = host_env.spec
+        obs = {field.name: jax.ShapeDtypeStruct((*batch.to_learner(np.zeros(batch.total)).shape, *field.shape),
+                                                bool if field.kind == MASK else jnp.float32)
+               for field in spec.observation}  # fmt: skip
+        keys = jax.ShapeDtypeStruct((num_seeds, 2) if num_seeds else (2,), jnp.uint32)
+        return jax.eval_shape(lambda key, obs: init_from_obs(*start(key)[::2], obs), keys, obs)
+
+    return HostTrainer(init, update, resume, template)
+
+
+RESUME_STREAM = 0x5E5  # fold_in constant of the reset keys on resume: a stream the rollout's splits never draw
+
+
+def fresh_carry(config: TrainConfig, carry: ppo.RolloutCarry, obs: dict) -> ppo.RolloutCarry:
+    """`carry` restarted at `obs` (B, ...): every env at an episode start, no carried history (done_history
+    True, so the loss treats the carried slots as belonging to other episodes); the key chain is kept."""
+    k = config.history_len
+    return carry.replace(
+        obs=obs,
+        z_past=jnp.zeros_like(carry.z_past),
+        episode_start=jnp.ones_like(carry.episode_start),
+        obs_history=jax.tree.map(lambda x: jnp.repeat(x[None], k - 1, axis=0), obs),
+        done_history=jnp.ones_like(carry.done_history),
+    )

@@ -6,7 +6,7 @@ from __future__ import annotations
 import jax
 import numpy as np
 import pytest
-from train_helpers import train
+from train_helpers import seed_keys, train, train_seeds
 
 import envs_jax.maze as maze
 from envs_jax.host import JaxEnvOnHost
@@ -23,7 +23,7 @@ def test_host_driver_on_the_maze_gives_the_device_driver_metrics():
     env, params = maze.make("easy")
     config = config_for("tart", **SMALL)
     device_state, device_metrics = train(env, params, config, seed=3)
-    init, update = make_host_train(config, JaxEnvOnHost(env, params, config.num_envs))
+    init, update, *_ = make_host_train(config, JaxEnvOnHost(env, params, config.num_envs))
     learner, carry = init(jax.random.PRNGKey(3))
     history = []
     for _ in range(config.updates_per_chunk):
@@ -44,18 +44,44 @@ def test_host_driver_on_the_maze_gives_the_device_driver_metrics():
 def test_a_restarted_env_is_cut_as_a_truncation_and_a_wrong_batch_is_named():
     env, params = maze.make("easy")
     config = config_for("hppo", num_envs=4, rollout_steps=4, updates_per_chunk=1, num_epochs=1, num_minibatches=1)
-    with pytest.raises(ValueError, match="the host env has 8 envs, config.num_envs is 4"):
+    with pytest.raises(ValueError, match=r"the host env has 8 envs, the learner needs 4 \(config.num_envs is 4\)"):
         make_host_train(config, JaxEnvOnHost(env, params, 8))
+    with pytest.raises(ValueError, match="the learner needs 12 = 3 seeds x 4"):
+        make_host_train(config, JaxEnvOnHost(env, params, 8), num_seeds=3)
 
     class Restarting(JaxEnvOnHost):
         def step(self, key, action):
             obs, reward, terminated, truncated, info = super().step(key, action)
             return obs, reward, terminated, truncated, info | {"restarted": np.array([True, False, False, False])}
 
-    init, update = make_host_train(config, Restarting(env, params, 4))
+    init, update, *_ = make_host_train(config, Restarting(env, params, 4))
     learner, carry = init(jax.random.PRNGKey(0))
     learner, carry, metrics = update(learner, carry)
     assert np.asarray(carry.episode_start).tolist() == [True, False, False, False]
     assert float(metrics["episodes"]) >= config.rollout_steps  # env 0 ended every step
     assert int(learner.update) == 1 and np.isfinite(float(metrics["loss_total"]))
     assert isinstance(learner, ppo.Learner)
+
+
+def test_seeds_share_one_host_env_and_each_gets_its_device_run():
+    # S = 2 seeds x B = 8 envs in one host env of 16: seed s's rows are its own device run's (seeds 3 and 5)
+    env, params = maze.make("easy")
+    config = config_for("hppo", **(SMALL | dict(num_envs=8, updates_per_chunk=2)))
+    seeds = (3, 5)
+    _, device_metrics = train_seeds(env, params, config, seeds)
+    init, update, resume, _ = make_host_train(config, JaxEnvOnHost(env, params, 16), num_seeds=2)
+    learner, carry = init(seed_keys(seeds))
+    history = []
+    for _ in range(config.updates_per_chunk):
+        learner, carry, metrics = update(learner, carry)
+        history.append(jax.device_get(metrics))
+    assert np.asarray(learner.update).tolist() == [2, 2]
+    for name, values in device_metrics.items():
+        host = np.stack([m[name] for m in history], axis=1)  # (S, updates)
+        np.testing.assert_allclose(host, values, rtol=1e-4, atol=1e-5, err_msg=name)
+    # resume: a fresh context for every env of both seeds, the learner and the key chain untouched
+    resumed = resume(carry)
+    assert np.asarray(resumed.episode_start).all() and np.asarray(resumed.done_history).all()
+    np.testing.assert_array_equal(resumed.key, carry.key)
+    learner, resumed, metrics = update(learner, resumed)
+    assert np.isfinite(np.asarray(metrics["loss_total"])).all() and np.asarray(learner.update).tolist() == [3, 3]
