@@ -56,6 +56,18 @@ class SeedBatch:
         self.total = (num_seeds or 1) * num_envs
         self.map = (lambda f, *a, **kw: f) if num_seeds is None else jax.vmap  # vmap over the seed axis when seeded
 
+    @classmethod
+    def checked(cls, host_env, num_seeds: int | None, num_envs: int) -> SeedBatch:
+        """The batch of `num_seeds` x `num_envs`, or an error naming the mismatch with `host_env`."""
+        if num_seeds is not None and num_seeds < 1:
+            raise ValueError(f"num_seeds must be >= 1 or None, got {num_seeds}")
+        batch = cls(num_seeds, num_envs)
+        if host_env.num_envs != batch.total:
+            seeds = "" if num_seeds is None else f" = {num_seeds} seeds x {num_envs}"
+            raise ValueError(f"the host env has {host_env.num_envs} envs, the learner needs {batch.total}{seeds} "
+                             f"(config.num_envs is {num_envs})")  # fmt: skip
+        return batch
+
     def to_learner(self, tree):
         if self.num_seeds is None:
             return tree
@@ -74,13 +86,7 @@ class SeedBatch:
 
 def make_host_train(config: TrainConfig, host_env, num_seeds: int | None = None) -> HostTrainer:
     """(init, update, resume) of the host driver on `host_env` (module docstring); validates the config first."""
-    batch = SeedBatch(num_seeds, config.num_envs)
-    if num_seeds is not None and num_seeds < 1:
-        raise ValueError(f"num_seeds must be >= 1 or None, got {num_seeds}")
-    if host_env.num_envs != batch.total:
-        seeds = "" if num_seeds is None else f" = {num_seeds} seeds x {config.num_envs}"
-        raise ValueError(f"the host env has {host_env.num_envs} envs, the learner needs {batch.total}{seeds} "
-                         f"(config.num_envs is {config.num_envs})")  # fmt: skip
+    batch = SeedBatch.checked(host_env, num_seeds, config.num_envs)
     parts = ppo.make_parts(config, host_env, None)
     seed_map = batch.map
     decide, record = jax.jit(seed_map(parts.decide)), jax.jit(seed_map(parts.record))
@@ -95,32 +101,105 @@ def make_host_train(config: TrainConfig, host_env, num_seeds: int | None = None)
         init_key, reset_key, key = start(key)
         return init_from_obs(init_key, key, batch.to_learner(host_env.reset(batch.env_keys(reset_key))))
 
+    def ppo_decide(state):
+        learner, carry = state
+        carry, decision, step_key = decide(learner.params, carry)
+        return (learner, carry), decision, (decision["option"], decision["continuous"]), step_key
+
+    def ppo_record(state, decision, step):
+        learner, carry = state
+        carry, transition = record(learner.params, carry, decision, *step)
+        return (learner, carry), transition
+
     def update(learner: ppo.Learner, carry: ppo.RolloutCarry):
-        transitions = []
-        for _ in range(config.rollout_steps):
-            carry, decision, step_key = decide(learner.params, carry)
-            action = batch.to_env(jax.device_get((decision["option"], decision["continuous"])))
-            obs, reward, terminated, truncated, info = host_env.step(batch.env_keys(step_key), action)
-            truncated = np.asarray(truncated) | np.asarray(info.get("restarted", False))
-            info = {"final_obs": info["final_obs"], **{name: info[name] for name in INFO_ARRAYS if name in info}}
-            step = batch.to_learner((obs, reward, terminated, truncated, info))
-            carry, transition = record(learner.params, carry, decision, *step)
-            transitions.append(transition)
-        return learn(learner, carry, stack(transitions))
+        (learner, carry), trajectory = host_rollout(host_env, batch, config.rollout_steps, ppo_decide, ppo_record,
+                                                    (learner, carry), stack)  # fmt: skip
+        return learn(learner, carry, trajectory)
 
     def resume(carry: ppo.RolloutCarry) -> ppo.RolloutCarry:
         reset_key = jax.device_get(seed_map(lambda key: jax.random.fold_in(key, RESUME_STREAM))(carry.key))
         return fresh(carry, batch.to_learner(host_env.reset(batch.env_keys(reset_key))))
 
     def template():
-        spec = host_env.spec
-        obs = {field.name: jax.ShapeDtypeStruct((*batch.to_learner(np.zeros(batch.total)).shape, *field.shape),
-                                                bool if field.kind == MASK else jnp.float32)
-               for field in spec.observation}  # fmt: skip
         keys = jax.ShapeDtypeStruct((num_seeds, 2) if num_seeds else (2,), jnp.uint32)
-        return jax.eval_shape(lambda key, obs: init_from_obs(*start(key)[::2], obs), keys, obs)
+        return jax.eval_shape(lambda key: init_from_obs(*start(key)[::2], observation_shapes(host_env.spec, batch)),
+                              keys)  # fmt: skip
 
     return HostTrainer(init, update, resume, template)
+
+
+def host_rollout(host_env, batch: SeedBatch, steps: int, decide: Callable, record: Callable, state, stack: Callable):
+    """`steps` steps of `host_env` driven by the jitted pieces: decide(state) -> (state, decision, action,
+    step_key), the env step on numpy, record(state, decision, (obs, reward, terminated, truncated, info)) ->
+    (state, record); returns (state, the records stacked over time). A restarted env arrives as a truncation."""
+    records = []
+    for _ in range(steps):
+        state, decision, action, step_key = decide(state)
+        obs, reward, terminated, truncated, info = host_env.step(batch.env_keys(step_key),
+                                                                 batch.to_env(jax.device_get(action)))  # fmt: skip
+        truncated = np.asarray(truncated) | np.asarray(info.get("restarted", False))
+        info = {"final_obs": info["final_obs"], **{name: info[name] for name in INFO_ARRAYS if name in info}}
+        state, step_record = record(state, decision, batch.to_learner((obs, reward, terminated, truncated, info)))
+        records.append(step_record)
+    return state, stack(records)
+
+
+def make_offpolicy_host_train(algorithm, train_config: TrainConfig, config, host_env, total_steps: int,
+                              num_seeds: int | None = None) -> HostTrainer:  # fmt: skip
+    """The off-policy loop (tart_jax.baselines.offpolicy: PADDPG, P-DQN, MP-DQN, HyAR) driven from the host:
+    (init, update, resume, template) as `make_host_train`, on one `OffPolicyState` per seed (its env_state None).
+
+    The same jitted decide, record and learn as driver 1's `lax.scan`: decide returns the action and the keys
+    (not the state, so the replay buffer is never copied out of a per-step call), record and learn take the
+    state donated, so the replay is updated in place. resume(state) resets the host env and carries the
+    replay, the learner and the counters on (episode returns restart at 0).
+    """
+    from tart_jax.baselines import offpolicy
+
+    batch = SeedBatch.checked(host_env, num_seeds, train_config.num_envs)
+    parts = offpolicy.make_parts(algorithm, train_config, config, host_env, None, total_steps)
+    seed_map = batch.map
+    decide = jax.jit(seed_map(parts.decide))
+    record = jax.jit(seed_map(parts.record), donate_argnums=0)
+    learn = jax.jit(seed_map(parts.learn), donate_argnums=0)
+    start, init_from_obs = jax.jit(seed_map(parts.start)), jax.jit(seed_map(parts.init_from_obs))
+    time_axis = 0 if num_seeds is None else 1
+    stack = jax.jit(lambda records: jax.tree.map(lambda *xs: jnp.stack(xs, axis=time_axis), *records))
+
+    def offpolicy_decide(state):
+        decision, action, key, step_key = decide(state)
+        return state.replace(key=key), decision, action, step_key
+
+    def offpolicy_record(state, decision, step):
+        return record(state, decision, *step)
+
+    def init(key: jax.Array):
+        agent_key, reset_key, key = start(key)
+        return init_from_obs(agent_key, key, batch.to_learner(host_env.reset(batch.env_keys(reset_key))))
+
+    def update(state):
+        state, stats = host_rollout(host_env, batch, train_config.rollout_steps, offpolicy_decide, offpolicy_record,
+                                    state, stack)  # fmt: skip
+        return learn(state, stats)
+
+    def resume(state):
+        reset_key = jax.device_get(seed_map(lambda key: jax.random.fold_in(key, RESUME_STREAM))(state.key))
+        obs = batch.to_learner(host_env.reset(batch.env_keys(reset_key)))
+        return state.replace(obs=jax.tree.map(jnp.asarray, obs), episode_return=jnp.zeros_like(state.episode_return))
+
+    def template():
+        keys = jax.ShapeDtypeStruct((num_seeds, 2) if num_seeds else (2,), jnp.uint32)
+        return jax.eval_shape(lambda key: init_from_obs(*start(key)[::2], observation_shapes(host_env.spec, batch)),
+                              keys)  # fmt: skip
+
+    return HostTrainer(init, update, resume, template)
+
+
+def observation_shapes(spec, batch: SeedBatch) -> dict:
+    """The learner's observation (B, ...) or (S, B, ...) as ShapeDtypeStructs, from the env's spec."""
+    lead = (batch.num_envs,) if batch.num_seeds is None else (batch.num_seeds, batch.num_envs)
+    return {field.name: jax.ShapeDtypeStruct((*lead, *field.shape), bool if field.kind == MASK else jnp.float32)
+            for field in spec.observation}  # fmt: skip
 
 
 RESUME_STREAM = 0x5E5  # fold_in constant of the reset keys on resume: a stream the rollout's splits never draw

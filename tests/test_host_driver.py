@@ -11,8 +11,9 @@ from train_helpers import seed_keys, train, train_seeds
 import envs_jax.maze as maze
 from envs_jax.host import JaxEnvOnHost
 from tart_jax import ppo
+from tart_jax.baselines import make_algorithm, offpolicy, offpolicy_config_for
 from tart_jax.config import config_for
-from tart_jax.host_driver import make_host_train
+from tart_jax.host_driver import make_host_train, make_offpolicy_host_train
 
 pytestmark = pytest.mark.timeout(600)
 SMALL = dict(num_envs=16, rollout_steps=8, updates_per_chunk=4, num_epochs=2, num_minibatches=2, warmup_updates=1)
@@ -85,3 +86,30 @@ def test_seeds_share_one_host_env_and_each_gets_its_device_run():
     np.testing.assert_array_equal(resumed.key, carry.key)
     learner, resumed, metrics = update(learner, resumed)
     assert np.isfinite(np.asarray(metrics["loss_total"])).all() and np.asarray(learner.update).tolist() == [3, 3]
+
+
+def test_offpolicy_host_driver_on_the_maze_gives_the_device_driver_metrics():
+    # PADDPG: actor and critic updates from the replay, learning from the second update on
+    env, params = maze.make("easy")
+    train_config = config_for("hppo", num_envs=8, rollout_steps=4, updates_per_chunk=4, channels=4, state_dim=16)
+    config = offpolicy_config_for("paddpg", hidden=32, replay_size=256, learning_starts=32, gradient_steps=2)
+    algorithm = make_algorithm("paddpg", train_config, config, env)
+    init, update_chunk = offpolicy.make_train(algorithm, train_config, config, env, params, total_steps=1000)
+    device_state, device_metrics = jax.jit(update_chunk)(jax.jit(init)(jax.random.PRNGKey(2)))
+    host = make_offpolicy_host_train(algorithm, train_config, config, JaxEnvOnHost(env, params, 8), 1000)
+    state = host.init(jax.random.PRNGKey(2))
+    history = []
+    for _ in range(train_config.updates_per_chunk):
+        state, metrics = host.update(state)
+        history.append(jax.device_get(metrics))
+    assert float(history[-1]["learning"]) == 1.0 and int(state.env_steps) == int(device_state.env_steps) == 128
+    for name, values in device_metrics.items():
+        np.testing.assert_allclose(np.stack([m[name] for m in history]), values, rtol=1e-4, atol=1e-5, err_msg=name)
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5), state.params,
+                 device_state.params)  # fmt: skip
+    np.testing.assert_array_equal(state.buffer.data.option, device_state.buffer.data.option)
+    # resume: the replay, the learner and the counters are carried on, the env restarts
+    resumed = host.resume(state)
+    assert int(resumed.env_steps) == 128 and not np.asarray(resumed.episode_return).any()
+    resumed, metrics = host.update(resumed)
+    assert int(resumed.updates) == 5 and np.isfinite(jax.device_get(metrics["loss_critic"]))

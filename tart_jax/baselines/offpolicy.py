@@ -13,6 +13,9 @@ warm-up for HyAR (`Algorithm.warmup_steps`), whose reference anneals its noise o
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from typing import NamedTuple
+
 import jax
 import jax.numpy as jnp
 from flax import struct
@@ -40,9 +43,29 @@ class OffPolicyState:
     episode_return: jax.Array  # (num_envs,) running return of each env's current episode
 
 
+class OffPolicyParts(NamedTuple):
+    """The pieces of the off-policy loop: driver 1 (`update_chunk`, on device) composes them in a `lax.scan`, the
+    host driver (tart_jax.host_driver.make_offpolicy_host_train) calls the same jitted decide, record and learn."""
+
+    init: Callable  # key -> OffPolicyState (driver 1: the env reset on device)
+    update_chunk: Callable  # OffPolicyState -> (OffPolicyState, metrics (updates_per_chunk,))
+    start: Callable  # key -> (agent_key, reset_key, key): the keys of init, in driver 1's order
+    init_from_obs: Callable  # (agent_key, key, obs (B, ...), env_state) -> OffPolicyState
+    decide: Callable  # OffPolicyState -> (decision, env action, next key, step key); the state is not returned
+    record: Callable  # (state, decision, obs, reward, terminated, truncated, info) -> (state, step stats)
+    learn: Callable  # (state, stats (T, B)) -> (state, metrics): gradient steps, the update's metrics and count
+
+
 def make_train(algorithm: Algorithm, train_config: TrainConfig, config: OffPolicyConfig, env, env_params,
                total_steps: int):  # fmt: skip
     """(init, update_chunk) of `algorithm` on `env`; see the module docstring. Shapes per seed."""
+    parts = make_parts(algorithm, train_config, config, env, env_params, total_steps)
+    return parts.init, parts.update_chunk
+
+
+def make_parts(algorithm: Algorithm, train_config: TrainConfig, config: OffPolicyConfig, env, env_params,
+               total_steps: int) -> OffPolicyParts:  # fmt: skip
+    """Every piece of the loop of `algorithm` on `env` (validated first); env_params may be None for a host env."""
     config.validate()
     num_envs, rollout_steps = train_config.num_envs, train_config.rollout_steps
     if config.replay_size % num_envs:
@@ -56,13 +79,13 @@ def make_train(algorithm: Algorithm, train_config: TrainConfig, config: OffPolic
         """Env steps since the policy first acts / exploration steps (unclipped: schedules clip it)."""
         return jnp.maximum(env_steps - explore_from, 0) / exploration_steps
 
-    reset = jax.vmap(env.reset, (0, None))
-    step = jax.vmap(env.step, (0, 0, 0, None))
     spec = spec_of(env)
 
-    def init(key: jax.Array) -> OffPolicyState:
+    def start(key: jax.Array):
         agent_key, env_key, key = jax.random.split(key, 3)
-        obs, env_state = reset(jax.random.split(env_key, num_envs), env_params)
+        return agent_key, env_key, key
+
+    def init_from_obs(agent_key: jax.Array, key: jax.Array, obs, env_state=None) -> OffPolicyState:
         one_obs = jax.tree.map(lambda x: x[0], obs)
         agent = algorithm.init(agent_key, one_obs)
         example = Transition(
@@ -74,13 +97,21 @@ def make_train(algorithm: Algorithm, train_config: TrainConfig, config: OffPolic
         return OffPolicyState(agent, buffer, env_state, obs, key, jnp.int32(0), jnp.int32(0),
                               jnp.zeros(num_envs, jnp.float32))  # fmt: skip
 
-    def env_step(state: OffPolicyState, _):
+    def init(key: jax.Array) -> OffPolicyState:
+        agent_key, env_key, key = start(key)
+        obs, env_state = jax.vmap(env.reset, (0, None))(jax.random.split(env_key, num_envs), env_params)
+        return init_from_obs(agent_key, key, obs, env_state)
+
+    def decide(state: OffPolicyState):
+        """The exploring action of every env; returns the keys instead of the state, so that a host loop calling
+        it per step never copies the replay buffer out of the jitted call."""
         act_key, step_key, key = jax.random.split(state.key, 3)
         decision = algorithm.act(state.params, state.obs, act_key, exploration_progress(state.env_steps))
-        action = (decision.option, to_env_box(spec, decision.continuous))
-        obs, env_state, reward, terminated, truncated, info = step(
-            jax.random.split(step_key, num_envs), state.env_state, action, env_params
-        )
+        return decision, (decision.option, to_env_box(spec, decision.continuous)), key, step_key
+
+    def record(state: OffPolicyState, decision, obs, reward, terminated, truncated, info: dict):
+        """The step's transition into the replay (the episode's last observation as next_obs where it ended),
+        obs and the counters moved on; the stats the update's metrics read."""
         transition = Transition(
             obs=state.obs, option=decision.option, continuous=decision.continuous, record=decision.record,
             reward=reward.astype(jnp.float32), next_obs=info["final_obs"], terminated=terminated.astype(jnp.float32),
@@ -94,12 +125,19 @@ def make_train(algorithm: Algorithm, train_config: TrainConfig, config: OffPolic
             "option": decision.option,
         }
         state = state.replace(
-            buffer=replay.add(state.buffer, transition), env_state=env_state, obs=obs, key=key,
-            env_steps=state.env_steps + num_envs, episode_return=jnp.where(done, 0.0, returns),
+            buffer=replay.add(state.buffer, transition), obs=obs, env_steps=state.env_steps + num_envs,
+            episode_return=jnp.where(done, 0.0, returns),
         )  # fmt: skip
         return state, stats
 
-    def learn(state: OffPolicyState):
+    def env_step(state: OffPolicyState, _):
+        decision, action, key, step_key = decide(state)
+        obs, env_state, reward, terminated, truncated, info = jax.vmap(env.step, (0, 0, 0, None))(
+            jax.random.split(step_key, num_envs), state.env_state, action, env_params
+        )
+        return record(state.replace(env_state=env_state, key=key), decision, obs, reward, terminated, truncated, info)
+
+    def gradient_steps(state: OffPolicyState):
         def body(carry, key):
             agent, _ = carry
             agent, metrics = algorithm.update(agent, state.buffer, key)
@@ -117,9 +155,9 @@ def make_train(algorithm: Algorithm, train_config: TrainConfig, config: OffPolic
         agent, metrics = jax.lax.cond(ready, run, lambda agent: (agent, zeros), state.params)
         return state.replace(params=agent, key=jax.random.fold_in(state.key, 2)), metrics | {"learning": ready * 1.0}
 
-    def update(state: OffPolicyState, _):
-        state, stats = jax.lax.scan(env_step, state, None, rollout_steps)
-        state, metrics = learn(state)
+    def learn(state: OffPolicyState, stats: dict):
+        """After a rollout of T steps (stats (T, B)): the gradient steps, the update's metrics, the count."""
+        state, metrics = gradient_steps(state)
         ended = stats["ended"].astype(jnp.float32)
         episodes = jnp.maximum(ended.sum(), 1.0)
         metrics = dict(metrics) | {
@@ -131,11 +169,15 @@ def make_train(algorithm: Algorithm, train_config: TrainConfig, config: OffPolic
         }
         return state.replace(updates=state.updates + 1), metrics
 
+    def update(state: OffPolicyState, _):
+        state, stats = jax.lax.scan(env_step, state, None, rollout_steps)
+        return learn(state, stats)
+
     def update_chunk(state: OffPolicyState):
         """`updates_per_chunk` updates; metrics stacked (updates_per_chunk,)."""
         return jax.lax.scan(update, state, None, train_config.updates_per_chunk)
 
-    return init, update_chunk
+    return OffPolicyParts(init, update_chunk, start, init_from_obs, decide, record, learn)
 
 
 def exploration_start(warmup_steps: int, config: OffPolicyConfig, steps_per_update: int) -> int:
