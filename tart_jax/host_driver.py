@@ -55,6 +55,8 @@ class SeedBatch:
         self.num_seeds, self.num_envs = num_seeds, num_envs
         self.total = (num_seeds or 1) * num_envs
         self.map = (lambda f, *a, **kw: f) if num_seeds is None else jax.vmap  # vmap over the seed axis when seeded
+        # jitted once: split eagerly under vmap dispatches op by op, every env step
+        self._split = jax.jit(self.map(lambda key: jax.random.split(key, num_envs)))
 
     @classmethod
     def checked(cls, host_env, num_seeds: int | None, num_envs: int) -> SeedBatch:
@@ -80,8 +82,7 @@ class SeedBatch:
 
     def env_keys(self, keys: jax.Array) -> np.ndarray:
         """Per-env keys (S * B, 2) from per-seed keys: env b of seed s gets split(keys[s], B)[b], as in driver 1."""
-        split = self.map(lambda key: jax.random.split(key, self.num_envs))
-        return self.to_env(jax.device_get(split(keys)))
+        return self.to_env(jax.device_get(self._split(keys)))
 
 
 def make_host_train(config: TrainConfig, host_env, num_seeds: int | None = None) -> HostTrainer:
