@@ -10,7 +10,7 @@ from train_helpers import seed_keys, train, train_seeds
 
 import envs_jax.maze as maze
 from envs_jax.host import JaxEnvOnHost
-from tart_jax import ppo
+from tart_jax import evaluate, ppo
 from tart_jax.baselines import make_algorithm, offpolicy, offpolicy_config_for
 from tart_jax.config import config_for
 from tart_jax.host_driver import make_host_train, make_offpolicy_host_train
@@ -113,3 +113,9 @@ def test_offpolicy_host_driver_on_the_maze_gives_the_device_driver_metrics():
     assert int(resumed.env_steps) == 128 and not np.asarray(resumed.episode_return).any()
     resumed, metrics = host.update(resumed)
     assert int(resumed.updates) == 5 and np.isfinite(jax.device_get(metrics["loss_critic"]))
+    # greedy evaluation on a host env: one finished episode per env, the env's per-env metrics as episode fields
+    eval_env = JaxEnvOnHost(env, maze.make("easy", split="val")[1], 4)
+    policy, memory = offpolicy.greedy_policy(algorithm, eval_env, 4)
+    result = evaluate.evaluate_on_host(policy, memory, eval_env, resumed.params, jax.random.PRNGKey(0))
+    assert len(result["episodes"]) == 4 and {"success", "episode_return"} <= set(result["episode"])
+    assert result["option_counts"].sum() >= 4

@@ -202,10 +202,17 @@ def to_env_box(spec: EnvSpec, continuous: jax.Array) -> jax.Array:
 def make_evaluate(algorithm: Algorithm, env, env_params, num_envs: int):
     """The shared evaluation protocol (`tart_jax.evaluate`) with the algorithm's greedy policy:
     evaluate(agent_state, key) -> {"episode": {metric: (num_envs,)}, "option_counts", "visits" (maze)}."""
+    policy, memory = greedy_policy(algorithm, env, num_envs)
+    return evaluation.make_policy_evaluate(policy, memory, env, env_params, num_envs)
+
+
+def greedy_policy(algorithm: Algorithm, env, num_envs: int):
+    """(policy, its initial carry) of the algorithm's greedy action on `env` (a JAX or a host env), in the form
+    `evaluate.make_policy_evaluate` and `evaluate.evaluate_on_host` take; the baselines keep no memory."""
     spec = spec_of(env)
 
     def policy(agent, obs, memory, episode_start, key):
         option, continuous = algorithm.greedy(agent, obs)
         return option, to_env_box(spec, continuous), None, memory
 
-    return evaluation.make_policy_evaluate(policy, jnp.zeros((num_envs, 0)), env, env_params, num_envs)
+    return policy, jnp.zeros((num_envs, 0))
