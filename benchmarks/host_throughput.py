@@ -53,7 +53,6 @@ ROOT = pathlib.Path(__file__).resolve().parent
 sys.path.insert(0, str(ROOT.parent))
 
 import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 from maze_throughput import machine_info, write_json  # noqa: E402
 
@@ -153,8 +152,8 @@ class Rollouts:
         self.parts = ppo.make_parts(config, host_env, None)
         self.decide, self.record, self.learn = map(jax.jit, (self.parts.decide, self.parts.record, self.parts.learn))
         self.init_from_obs = jax.jit(self.parts.init_from_obs)
-        self.stack = jax.jit(lambda transitions: jax.tree.map(lambda *xs: jnp.stack(xs, axis=0), *transitions))
         self.batch = SeedBatch(None, config.num_envs)
+        self.stack = self.batch.stack  # the driver's own jitted stack
 
     def carry(self, key: jax.Array, env) -> ppo.RolloutCarry:
         """A fresh carry on `env`, which is reset (host_driver's init; the params it also makes are dropped)."""

@@ -57,6 +57,8 @@ class SeedBatch:
         self.map = (lambda f, *a, **kw: f) if num_seeds is None else jax.vmap  # vmap over the seed axis when seeded
         # jitted once: split eagerly under vmap dispatches op by op, every env step
         self._split = jax.jit(self.map(lambda key: jax.random.split(key, num_envs)))
+        time_axis = 0 if num_seeds is None else 1  # a seed's records are (T, B): (S, T, B) with the seed axis first
+        self.stack = jax.jit(lambda records: jax.tree.map(lambda *xs: jnp.stack(xs, axis=time_axis), *records))
 
     @classmethod
     def checked(cls, host_env, num_seeds: int | None, num_envs: int) -> SeedBatch:
@@ -84,6 +86,20 @@ class SeedBatch:
         """Per-env keys (S * B, 2) from per-seed keys: env b of seed s gets split(keys[s], B)[b], as in driver 1."""
         return self.to_env(jax.device_get(self._split(keys)))
 
+    def reset(self, host_env, keys: jax.Array, resume: bool = False):
+        """host_env reset from per-seed keys (folded into the resume stream on resume), obs shaped for the learner."""
+        if resume:
+            keys = jax.device_get(self.map(lambda key: jax.random.fold_in(key, RESUME_STREAM))(keys))
+        return self.to_learner(host_env.reset(self.env_keys(keys)))
+
+    def template(self, spec, start: Callable, init_from_obs: Callable):
+        """The shapes and dtypes init would give, from the env's spec, without touching the env."""
+        lead = (self.num_envs,) if self.num_seeds is None else (self.num_seeds, self.num_envs)
+        obs = {field.name: jax.ShapeDtypeStruct((*lead, *field.shape), bool if field.kind == MASK else jnp.float32)
+               for field in spec.observation}  # fmt: skip
+        keys = jax.ShapeDtypeStruct((*lead[:-1], 2), jnp.uint32)
+        return jax.eval_shape(lambda key: init_from_obs(*start(key)[::2], obs), keys)
+
 
 def make_host_train(config: TrainConfig, host_env, num_seeds: int | None = None) -> HostTrainer:
     """(init, update, resume) of the host driver on `host_env` (module docstring); validates the config first."""
@@ -91,16 +107,13 @@ def make_host_train(config: TrainConfig, host_env, num_seeds: int | None = None)
     parts = ppo.make_parts(config, host_env, None)
     seed_map = batch.map
     decide, record = jax.jit(seed_map(parts.decide)), jax.jit(seed_map(parts.record))
-    # the stacked rollout is (T, B) per seed: (S, T, B) with the seed axis first
     learn = jax.jit(seed_map(parts.learn))
     init_from_obs, start = jax.jit(seed_map(parts.init_from_obs)), jax.jit(seed_map(parts.start))
-    time_axis = 0 if num_seeds is None else 1
-    stack = jax.jit(lambda transitions: jax.tree.map(lambda *xs: jnp.stack(xs, axis=time_axis), *transitions))
     fresh = jax.jit(seed_map(lambda carry, obs: fresh_carry(config, carry, obs)))
 
     def init(key: jax.Array) -> tuple[ppo.Learner, ppo.RolloutCarry]:
         init_key, reset_key, key = start(key)
-        return init_from_obs(init_key, key, batch.to_learner(host_env.reset(batch.env_keys(reset_key))))
+        return init_from_obs(init_key, key, batch.reset(host_env, reset_key))
 
     def ppo_decide(state):
         learner, carry = state
@@ -114,22 +127,16 @@ def make_host_train(config: TrainConfig, host_env, num_seeds: int | None = None)
 
     def update(learner: ppo.Learner, carry: ppo.RolloutCarry):
         (learner, carry), trajectory = host_rollout(host_env, batch, config.rollout_steps, ppo_decide, ppo_record,
-                                                    (learner, carry), stack)  # fmt: skip
+                                                    (learner, carry))  # fmt: skip
         return learn(learner, carry, trajectory)
 
     def resume(carry: ppo.RolloutCarry) -> ppo.RolloutCarry:
-        reset_key = jax.device_get(seed_map(lambda key: jax.random.fold_in(key, RESUME_STREAM))(carry.key))
-        return fresh(carry, batch.to_learner(host_env.reset(batch.env_keys(reset_key))))
+        return fresh(carry, batch.reset(host_env, carry.key, resume=True))
 
-    def template():
-        keys = jax.ShapeDtypeStruct((num_seeds, 2) if num_seeds else (2,), jnp.uint32)
-        return jax.eval_shape(lambda key: init_from_obs(*start(key)[::2], observation_shapes(host_env.spec, batch)),
-                              keys)  # fmt: skip
-
-    return HostTrainer(init, update, resume, template)
+    return HostTrainer(init, update, resume, lambda: batch.template(host_env.spec, start, init_from_obs))
 
 
-def host_rollout(host_env, batch: SeedBatch, steps: int, decide: Callable, record: Callable, state, stack: Callable):
+def host_rollout(host_env, batch: SeedBatch, steps: int, decide: Callable, record: Callable, state):
     """`steps` steps of `host_env` driven by the jitted pieces: decide(state) -> (state, decision, action,
     step_key), the env step on numpy, record(state, decision, (obs, reward, terminated, truncated, info)) ->
     (state, record); returns (state, the records stacked over time). A restarted env arrives as a truncation."""
@@ -142,7 +149,7 @@ def host_rollout(host_env, batch: SeedBatch, steps: int, decide: Callable, recor
         info = {"final_obs": info["final_obs"], **{name: info[name] for name in INFO_ARRAYS if name in info}}
         state, step_record = record(state, decision, batch.to_learner((obs, reward, terminated, truncated, info)))
         records.append(step_record)
-    return state, stack(records)
+    return state, batch.stack(records)
 
 
 def make_offpolicy_host_train(algorithm, train_config: TrainConfig, config, host_env, total_steps: int,
@@ -164,8 +171,6 @@ def make_offpolicy_host_train(algorithm, train_config: TrainConfig, config, host
     record = jax.jit(seed_map(parts.record), donate_argnums=0)
     learn = jax.jit(seed_map(parts.learn), donate_argnums=0)
     start, init_from_obs = jax.jit(seed_map(parts.start)), jax.jit(seed_map(parts.init_from_obs))
-    time_axis = 0 if num_seeds is None else 1
-    stack = jax.jit(lambda records: jax.tree.map(lambda *xs: jnp.stack(xs, axis=time_axis), *records))
 
     def offpolicy_decide(state):
         decision, action, key, step_key = decide(state)
@@ -176,31 +181,18 @@ def make_offpolicy_host_train(algorithm, train_config: TrainConfig, config, host
 
     def init(key: jax.Array):
         agent_key, reset_key, key = start(key)
-        return init_from_obs(agent_key, key, batch.to_learner(host_env.reset(batch.env_keys(reset_key))))
+        return init_from_obs(agent_key, key, batch.reset(host_env, reset_key))
 
     def update(state):
         state, stats = host_rollout(host_env, batch, train_config.rollout_steps, offpolicy_decide, offpolicy_record,
-                                    state, stack)  # fmt: skip
+                                    state)  # fmt: skip
         return learn(state, stats)
 
     def resume(state):
-        reset_key = jax.device_get(seed_map(lambda key: jax.random.fold_in(key, RESUME_STREAM))(state.key))
-        obs = batch.to_learner(host_env.reset(batch.env_keys(reset_key)))
+        obs = batch.reset(host_env, state.key, resume=True)
         return state.replace(obs=jax.tree.map(jnp.asarray, obs), episode_return=jnp.zeros_like(state.episode_return))
 
-    def template():
-        keys = jax.ShapeDtypeStruct((num_seeds, 2) if num_seeds else (2,), jnp.uint32)
-        return jax.eval_shape(lambda key: init_from_obs(*start(key)[::2], observation_shapes(host_env.spec, batch)),
-                              keys)  # fmt: skip
-
-    return HostTrainer(init, update, resume, template)
-
-
-def observation_shapes(spec, batch: SeedBatch) -> dict:
-    """The learner's observation (B, ...) or (S, B, ...) as ShapeDtypeStructs, from the env's spec."""
-    lead = (batch.num_envs,) if batch.num_seeds is None else (batch.num_seeds, batch.num_envs)
-    return {field.name: jax.ShapeDtypeStruct((*lead, *field.shape), bool if field.kind == MASK else jnp.float32)
-            for field in spec.observation}  # fmt: skip
+    return HostTrainer(init, update, resume, lambda: batch.template(host_env.spec, start, init_from_obs))
 
 
 RESUME_STREAM = 0x5E5  # fold_in constant of the reset keys on resume: a stream the rollout's splits never draw
