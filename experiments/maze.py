@@ -22,10 +22,7 @@ checkpoints/ (orbax, at every validation evaluation).
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
-import math
-import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -33,14 +30,12 @@ from typing import NamedTuple
 
 import jax
 import numpy as np
-import tyro
 
 import envs_jax.maze as maze
 from envs_jax.maze import render
-from experiments import checkpointing, reporting, seeds
+from experiments import checkpointing, config_layers, outputs, reporting, seeds
 from experiments.maze_config import (
     PRESETS,
-    ConfigError,
     ExperimentConfig,
     check_run_dir,
     preset_config,
@@ -97,12 +92,6 @@ def build_trainer(config: ExperimentConfig, make_train: Callable = ppo.make_trai
     return Trainer(mesh, mesh.map(init), mesh.map(update_chunk), evaluate, template, walls)
 
 
-def chunking(config: ExperimentConfig) -> tuple[int, int]:
-    """(env steps per seed per chunk, chunks): total_steps rounded up to whole chunks."""
-    chunk_steps = config.train.batch_size * config.train.updates_per_chunk
-    return chunk_steps, math.ceil(config.total_steps / chunk_steps)
-
-
 def seed_keys(config: ExperimentConfig, stream: int | None) -> np.ndarray:
     """(S, 2) keys: PRNGKey(seed + i) for training (stream None or 0), folded with `stream` for evaluations."""
     keys = [jax.random.PRNGKey(config.seed + i) for i in range(config.seeds)]
@@ -130,7 +119,7 @@ def run(config: ExperimentConfig, make_train: Callable = ppo.make_train) -> dict
     check_run_dir(config, run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     reporting.write_json(dataclasses.asdict(config), run_dir / "config.json")
-    chunk_steps, num_chunks = chunking(config)
+    chunk_steps, num_chunks = outputs.chunking(config)
     platform = jax.devices()[0].platform
     print(
         f"{config.name}: {config.algo} on {config.difficulty}, {config.seeds} seeds on {config.num_devices} "
@@ -167,7 +156,7 @@ def train_chunks(
     """The host loop: chunks until the total, a progress line each, validation + checkpoint + training outputs
     every eval_every chunks and at the end. Updates `progress` in place; state has the padded seed axis."""
     mesh, train, run_dir = trainer.mesh, config.train, Path(config.out_dir) / config.name
-    chunk_steps, num_chunks = chunking(config)
+    chunk_steps, num_chunks = outputs.chunking(config)
     val_keys = seed_keys(config, 1)
     session_chunks = 0
     while progress.chunk < num_chunks:
@@ -178,54 +167,17 @@ def train_chunks(
         progress.add_chunk(metrics)
         session_chunks += 1
         seconds = time.perf_counter() - chunk_began
-        line = progress_line(progress, metrics, num_chunks, chunk_steps, seconds, time.perf_counter() - began)
+        line = outputs.progress_line(progress, metrics, num_chunks, chunk_steps, seconds, time.perf_counter() - began)
         print(line + (" (compiling)" if session_chunks == 1 else ""))
         if progress.chunk % config.eval_every == 0 or progress.chunk == num_chunks:
             host_state = mesh.unpad(state)
             summaries, _ = evaluate_seeds(trainer, "val", host_state.params, val_keys)
             better = progress.add_validation(summaries, host_state.params)
             progress.save(checkpointer, host_state)
-            write_training_outputs(run_dir, config, progress)
+            title = f"{config.name}: {config.algo} on {config.difficulty}, {config.seeds} seeds"
+            outputs.write_training_outputs(run_dir, config, progress, title)
             marks = " ".join(f"{s['success']:.2f}{'*' if b else ''}" for s, b in zip(summaries, better, strict=True))
             print(f"  val success per seed {marks} (* new best), checkpoint {progress.chunk}")
-
-
-def progress_line(
-    progress: Progress, metrics: dict, num_chunks: int, chunk_steps: int, seconds: float, elapsed: float
-) -> str:
-    """One chunk's line: env steps per seed, training success (mean and min over seeds), losses, throughput."""
-    success = metrics["success_rate"].mean(axis=1)  # (S,) this chunk's mean over its updates
-    losses = " ".join(
-        f"{name.removeprefix('loss_')} {metrics[name].mean():.3f}"
-        for name in ("loss_total", "loss_nce", "loss_vq")
-        if name in metrics
-    )
-    rate = chunk_steps * success.shape[0] / seconds
-    return (
-        f"chunk {progress.chunk}/{num_chunks}  steps {progress.chunk * chunk_steps:,}  success mean "
-        f"{success.mean():.3f} min {success.min():.3f}  loss {losses}  {elapsed:.0f} s  {rate:,.0f} steps/s"
-    )
-
-
-def write_training_outputs(run_dir: Path, config: ExperimentConfig, progress: Progress) -> None:
-    """curves.npz/csv, eval.npz/csv and learning_curve.png from the progress so far."""
-    batch_size = config.train.batch_size
-    updates = np.arange(1, next(iter(progress.curves.values())).shape[1] + 1)
-    index = {"update": updates, "env_steps": updates * batch_size}
-    reporting.write_npz(index | progress.curves, run_dir / "curves.npz")
-    reporting.write_per_seed_table(index, progress.curves, run_dir / "curves.csv")
-    eval_updates = progress.eval_chunk * config.train.updates_per_chunk
-    eval_index = {"chunk": progress.eval_chunk, "update": eval_updates, "env_steps": eval_updates * batch_size}
-    reporting.write_npz(eval_index | progress.evals, run_dir / "eval.npz")
-    reporting.write_per_seed_table(eval_index, progress.evals, run_dir / "eval.csv")
-    reporting.plot_learning_curve(
-        index["env_steps"],
-        progress.curves["success_rate"],
-        eval_index["env_steps"],
-        progress.evals["success"],
-        run_dir / "learning_curve.png",
-        title=f"{config.name}: {config.algo} on {config.difficulty}, {config.seeds} seeds",
-    )
 
 
 def write_final_outputs(
@@ -238,11 +190,7 @@ def write_final_outputs(
     began: float,
 ) -> dict:
     """final_metrics.npz/csv, heatmap.png and summary.json; prints the table. Returns the summary."""
-    names = [n for n in LEADING_METRICS if n in summaries[0]] + [n for n in summaries[0] if n not in LEADING_METRICS]
-    final = {name: np.array([summary[name] for summary in summaries]) for name in names}
-    reporting.write_npz({"seed": np.arange(config.seeds) + config.seed} | final, run_dir / "final_metrics.npz")
-    rows = [[config.seed + i, *(final[name][i].item() for name in names)] for i in range(config.seeds)]
-    reporting.write_csv(["seed", *names], rows, run_dir / "final_metrics.csv")
+    statistics = outputs.write_final_metrics(run_dir, config, summaries, LEADING_METRICS)
     layout = 0
     render.render_heatmap(
         walls[layout],
@@ -251,47 +199,18 @@ def write_final_outputs(
         title=f"{config.name}: visits on test layout {layout} ({config.seeds} seeds x {config.eval_episodes} episodes, "
         "best checkpoints)",
     )
-    statistics = reporting.across_seeds(final, random_seed=config.seed)
-    seconds = time.perf_counter() - began
-    summary = {
-        "name": config.name,
-        "algo": config.algo,
-        "difficulty": config.difficulty,
-        "seeds": config.seeds,
-        "env_steps_per_seed": progress.chunk * config.train.batch_size * config.train.updates_per_chunk,
-        "chunks": progress.chunk,
-        "wall_seconds": seconds,
-        "best_chunk": progress.best_chunk.tolist(),
-        "best_val_success": progress.best_score[:, 0].tolist(),
-        "test": statistics,
-    }
-    reporting.write_json(summary, run_dir / "summary.json")
-    print(f"test layouts, best validation checkpoint per seed ({config.eval_episodes} episodes per seed):")
-    print(reporting.format_table(statistics))
-    print(f"wrote {run_dir}/ in {seconds:.1f} s")
-    return summary
+    split = f"test layouts ({config.eval_episodes} episodes per seed)"
+    return outputs.write_summary(run_dir, config, progress, statistics, began, split, difficulty=config.difficulty)
 
 
 def parse_args(argv: list[str] | None = None) -> ExperimentConfig:
     """--preset is read first and gives tyro the defaults that the other flags then override."""
-    argv = sys.argv[1:] if argv is None else list(argv)
-    parser = argparse.ArgumentParser(add_help=False)
-    parser.add_argument("--preset", choices=tuple(PRESETS), default="default")
-    known, _ = parser.parse_known_args(argv)
-    return tyro.cli(ExperimentConfig, default=preset_config(known.preset), args=argv, description=__doc__)
+    return config_layers.parse_with_preset(ExperimentConfig, PRESETS, preset_config, argv, __doc__)
 
 
 def main(argv: list[str] | None = None) -> dict:
     """The command line (argv: sys.argv[1:] by default); a bad config exits 2, a non-finite loss 1."""
-    config = parse_args(argv)
-    try:
-        return run(config)
-    except ConfigError as error:
-        print(f"experiments.maze: error: {error}", file=sys.stderr)
-        raise SystemExit(2) from None
-    except NonFiniteError as error:
-        print(f"experiments.maze: error: {error}", file=sys.stderr)
-        raise SystemExit(1) from None
+    return config_layers.run_cli("experiments.maze", run, parse_args(argv), (NonFiniteError,))
 
 
 if __name__ == "__main__":

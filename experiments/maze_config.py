@@ -8,15 +8,13 @@ is compiled; `check_run_dir` guards an existing run directory and a `--resume` a
 from __future__ import annotations
 
 import dataclasses
-import json
 from pathlib import Path
 from typing import Literal
 
-from experiments import checkpointing, seeds
-from tart_jax.baselines.config import OFF_POLICY_ALGORITHMS, OffPolicyConfig, offpolicy_config_for
-from tart_jax.config import TrainConfig, config_for
-
-Algo = Literal["tart", "tart-no-nce", "tart-no-vq", "hppo", "paddpg", "pdqn", "mpdqn", "hyar"]
+from experiments import config_layers, seeds
+from experiments.config_layers import Algo, ConfigError, flat_config  # noqa: F401 (this module's API)
+from tart_jax.baselines.config import OffPolicyConfig
+from tart_jax.config import TrainConfig
 
 
 @dataclasses.dataclass(frozen=True)
@@ -87,122 +85,38 @@ PRESETS: dict[str, dict] = {
 RESUMABLE_FIELDS = ("resume", "total_steps", "out_dir", "num_devices")
 
 
-class ConfigError(ValueError):
-    """A bad experiment setting, found before anything is compiled (the CLI prints it and exits 2)."""
-
-
 def preset_config(preset: str = "default", **fields) -> ExperimentConfig:
     """The ExperimentConfig of `preset` with `fields` on top (`train` may be a TrainConfig or a dict of fields)."""
-    spec = PRESETS[preset]
-    train = fields.pop("train", {})
-    if isinstance(train, TrainConfig):
-        train = {f.name: getattr(train, f.name) for f in dataclasses.fields(TrainConfig)}
-    offpolicy = fields.pop("offpolicy", {})
-    if isinstance(offpolicy, OffPolicyConfig):
-        offpolicy = dataclasses.asdict(offpolicy)
-    values = {key: value for key, value in spec.items() if key not in ("train", "offpolicy")}
-    return ExperimentConfig(
-        preset=preset, train=TrainConfig(**{**spec["train"], **train}),
-        offpolicy=OffPolicyConfig(**{**spec.get("offpolicy", {}), **offpolicy}), **{**values, **fields},
-    )  # fmt: skip
+    return config_layers.preset_config(ExperimentConfig, PRESETS, preset, **fields)
 
 
 def resolve_train(algo: str, train: TrainConfig, preset: str) -> TrainConfig:
-    """The train config `algo` runs: fields equal to the preset's follow config_for(algo); see the docstring.
-
-    The off-policy baselines take H-PPO's train config (no representation): they read only the shared fields
-    (num_envs, rollout_steps, updates_per_chunk, gamma and the torso).
-    """
-    algo = "hppo" if algo in OFF_POLICY_ALGORITHMS else algo
-    base, preset_train, algo_train = TrainConfig(), preset_config(preset).train, config_for(algo)
-    switches = {f.name for f in dataclasses.fields(TrainConfig) if getattr(algo_train, f.name) != getattr(base, f.name)}
-    preset_fields = {
-        f.name: getattr(preset_train, f.name)
-        for f in dataclasses.fields(TrainConfig)
-        if f.name not in switches and getattr(preset_train, f.name) != getattr(base, f.name)
-    }
-    user_fields = {
-        f.name: getattr(train, f.name)
-        for f in dataclasses.fields(TrainConfig)
-        if getattr(train, f.name) != getattr(preset_train, f.name)
-    }
-    try:
-        return config_for(algo, **{**preset_fields, **user_fields})
-    except ValueError as error:
-        raise ConfigError(f"train: {error}") from None
+    """The train config `algo` runs under `preset` (config_layers.resolve_train)."""
+    return config_layers.resolve_train(algo, train, preset_config(preset).train)
 
 
 def resolve_offpolicy(algo: str, offpolicy: OffPolicyConfig, preset: str) -> OffPolicyConfig:
-    """The off-policy config `algo` runs, by the same rule as `resolve_train`: your fields win, then the
-    algorithm's values (`offpolicy_config_for`), then the preset's."""
-    if algo not in OFF_POLICY_ALGORITHMS:
-        return offpolicy
-    fields = [f.name for f in dataclasses.fields(OffPolicyConfig)]
-    base, preset_values, algo_values = OffPolicyConfig(), preset_config(preset).offpolicy, offpolicy_config_for(algo)
-    switches = {name for name in fields if getattr(algo_values, name) != getattr(base, name)}
-    preset_fields = {name: getattr(preset_values, name) for name in fields
-                     if name not in switches and getattr(preset_values, name) != getattr(base, name)}  # fmt: skip
-    user_fields = {name: getattr(offpolicy, name) for name in fields
-                   if getattr(offpolicy, name) != getattr(preset_values, name)}  # fmt: skip
-    try:
-        return offpolicy_config_for(algo, **{**preset_fields, **user_fields})
-    except ValueError as error:
-        raise ConfigError(str(error)) from None
+    """The off-policy config `algo` runs under `preset` (config_layers.resolve_offpolicy)."""
+    return config_layers.resolve_offpolicy(algo, offpolicy, preset_config(preset).offpolicy)
 
 
 def resolve(config: ExperimentConfig) -> ExperimentConfig:
     """Fill the None fields, apply the algo rule and validate everything (ConfigError naming the field)."""
     preset = preset_config(config.preset)
     total_steps = preset.total_steps if config.total_steps is None else config.total_steps
-    for name, value in (
-        ("seeds", config.seeds),
-        ("eval_every", config.eval_every),
-        ("eval_episodes", config.eval_episodes),
-        ("total_steps", total_steps),
-    ):
-        if value < 1:
-            raise ConfigError(f"{name} must be >= 1, got {value}")
-    name = config.name or f"{config.difficulty}-{config.algo}"
-    if name in ("", ".", "..") or Path(name).name != name:
-        raise ConfigError(f"name must be a plain directory name, got {name!r}")
+    config_layers.check_at_least(1, seeds=config.seeds, eval_every=config.eval_every,
+                                 eval_episodes=config.eval_episodes, total_steps=total_steps)  # fmt: skip
+    name = config_layers.check_name(config.name or f"{config.difficulty}-{config.algo}")
     # one seed per device where there are enough (see experiments/__init__.py for why)
     default_devices = min(seeds.available_devices(), config.seeds)
     num_devices = default_devices if config.num_devices is None else config.num_devices
     if not 1 <= num_devices <= seeds.available_devices():
         raise ConfigError(f"num_devices must be in [1, {seeds.available_devices()}] (local devices), got {num_devices}")
-    train = resolve_train(config.algo, config.train, config.preset)
-    offpolicy = resolve_offpolicy(config.algo, config.offpolicy, config.preset)
-    if config.algo in OFF_POLICY_ALGORITHMS and offpolicy.replay_size % train.num_envs:
-        raise ConfigError(f"offpolicy.replay_size ({offpolicy.replay_size}) must be a multiple of train.num_envs "
-                          f"({train.num_envs})")  # fmt: skip
+    train, offpolicy = config_layers.resolve_sections(config, preset)
     return dataclasses.replace(config, total_steps=total_steps, name=name, num_devices=num_devices, train=train,
                                offpolicy=offpolicy)  # fmt: skip
 
 
-def flat_config(config: ExperimentConfig) -> dict:
-    """{"seeds": 5, ..., "train.num_envs": 64, ...} as JSON would store it."""
-    values = json.loads(json.dumps(dataclasses.asdict(config)))
-    for section in ("train", "offpolicy"):
-        values |= {f"{section}.{key}": value for key, value in values.pop(section).items()}
-    return values
-
-
 def check_run_dir(config: ExperimentConfig, run_dir: Path) -> None:
     """Refuse to overwrite a run with checkpoints unless resuming; on resume, the config must match."""
-    has_checkpoints = checkpointing.has_checkpoints(run_dir / "checkpoints")
-    if has_checkpoints and not config.resume:
-        raise ConfigError(f"{run_dir} already holds checkpoints: pass --resume to continue it or --name for a new run")
-    if has_checkpoints and (run_dir / "config.json").exists():
-        saved = json.loads((run_dir / "config.json").read_text())
-        for section in ("train", "offpolicy"):
-            saved |= {f"{section}.{key}": value for key, value in saved.pop(section, {}).items()}
-        requested = flat_config(config)
-        differing = [
-            f"{key}: saved {saved.get(key)!r}, requested {requested.get(key)!r}"
-            for key in sorted(set(saved) | set(requested))
-            if key not in RESUMABLE_FIELDS and saved.get(key) != requested.get(key)
-        ]
-        if differing:
-            raise ConfigError(
-                f"--resume: the config differs from {run_dir / 'config.json'}:\n  " + "\n  ".join(differing)
-            )
+    config_layers.check_run_dir(config, run_dir, RESUMABLE_FIELDS)

@@ -5,8 +5,8 @@ the validation evaluations, and per seed the params of its best validation so fa
 put it and the runner states of all seeds into one orbax checkpoint (`experiments.checkpointing`).
 
 Best checkpoint (the paper evaluates "the best checkpoint"): the validation with the highest success rate,
-then the lowest time to goal; ties go to the later one (at a saturated success rate, the policy trained
-longer).
+then the lowest time to goal (the air combat: TTE); ties go to the later one (at a saturated success rate,
+the policy trained longer).
 """
 
 from __future__ import annotations
@@ -52,7 +52,7 @@ class Progress:
     evals: dict[str, np.ndarray]  # validation metric -> (S, evaluations)
     eval_chunk: np.ndarray  # (evaluations,) chunks done at each validation
     best_params: dict  # the params of each seed's best validation (seed axis first)
-    best_score: np.ndarray  # (S, 2): (success, -time_to_goal) of that validation; higher is better
+    best_score: np.ndarray  # (S, 2): (success, -time) of that validation; higher is better
     best_chunk: np.ndarray  # (S,) chunks done at it
 
     @classmethod
@@ -66,13 +66,14 @@ class Progress:
         self.curves = _append(self.curves, metrics)
         self.chunk += 1
 
-    def add_validation(self, summaries: list[dict[str, float]], params) -> np.ndarray:
-        """Record a validation (one summary per seed) of `params`; returns (S,) bool: the seeds it is best for."""
+    def add_validation(self, summaries: list[dict], params, time_metric: str = "time_to_goal") -> np.ndarray:
+        """Record a validation (one summary per seed) of `params`; returns (S,) bool: the seeds it is best for.
+        Ties in success go to the lower `time_metric` (the maze's time to goal, the air combat's TTE)."""
         self.evals = _append(
             self.evals, {name: np.array([[s[name]] for s in summaries]) for name in sorted(summaries[0])}
         )
         self.eval_chunk = np.append(self.eval_chunk, self.chunk)
-        score = np.array([[summary["success"], -summary["time_to_goal"]] for summary in summaries])
+        score = np.array([[summary["success"], -summary[time_metric]] for summary in summaries])
         success, best_success = score[:, 0], self.best_score[:, 0]
         better = (success > best_success) | ((success == best_success) & (score[:, 1] >= self.best_score[:, 1]))
         self.best_score = np.where(better[:, None], score, self.best_score)

@@ -123,11 +123,12 @@ def _column_iqm(matrix: np.ndarray) -> np.ndarray:
 
 def format_table(statistics: dict[str, dict]) -> str:
     """The summary table: one row per metric with mean +- std, IQM and its 95 % CI."""
-    header = f"{'metric':<20} {'mean':>9} {'std':>8} {'IQM':>9} {'IQM 95% CI':>21}"
+    width = max([20, *map(len, statistics)])
+    header = f"{'metric':<{width}} {'mean':>9} {'std':>8} {'IQM':>9} {'IQM 95% CI':>21}"
     lines = [header, "-" * len(header)]
     for name, stat in statistics.items():
         interval = f"[{stat['ci_low']:.3f}, {stat['ci_high']:.3f}]"
-        lines.append(f"{name:<20} {stat['mean']:>9.3f} {stat['std']:>8.3f} {stat['iqm']:>9.3f} {interval:>21}")
+        lines.append(f"{name:<{width}} {stat['mean']:>9.3f} {stat['std']:>8.3f} {stat['iqm']:>9.3f} {interval:>21}")
     return "\n".join(lines)
 
 

@@ -128,7 +128,8 @@ def evaluate_on_host(policy, policy_carry, host_env, params, key: jax.Array, epi
     evaluation_seed) plays until it has finished `episodes_per_env` episodes with `policy` (the form of
     `make_policy_evaluate`; jitted here). An episode cut by a worker restart is not counted. Returns
     {"episodes": [the env's end-of-episode dict, in env order], "episode": {numeric metric: (E,) array},
-    "option_counts": (A,), "code_counts": (M,) when num_codes > 0}. The dicts are info["episodes"]'s where the
+    "option_counts": (A,), "code_counts": (M,) when num_codes > 0, and both per env: "env_option_counts" (N, A),
+    "env_code_counts" (N, M)}. The dicts are info["episodes"]'s where the
     env reports them (the air-combat pool: success, tte, spe, ...), else the per-env metrics of info.
     """
     if episodes_per_env < 1:
@@ -139,16 +140,17 @@ def evaluate_on_host(policy, policy_carry, host_env, params, key: jax.Array, epi
     obs = host_env.reset(np.asarray(jax.random.split(reset_key, num_envs)))
     memory, episode_start = policy_carry, np.ones(num_envs, bool)
     finished: list[list[dict]] = [[] for _ in range(num_envs)]
-    option_counts = np.zeros(host_env.spec.num_options)
-    code_counts = np.zeros(num_codes)
+    option_counts = np.zeros((num_envs, host_env.spec.num_options))  # per env: a seed-batched env splits them
+    code_counts = np.zeros((num_envs, num_codes))
     for _ in range(max_steps):
         key, act_key, step_key = jax.random.split(key, 3)
         option, continuous, code, memory = policy(params, obs, memory, episode_start, act_key)
         option, continuous = jax.device_get((option, continuous))
         counting = np.array([len(episodes) < episodes_per_env for episodes in finished])
-        option_counts += np.bincount(option[counting], minlength=len(option_counts))
+        rows = np.flatnonzero(counting)
+        np.add.at(option_counts, (rows, np.asarray(option)[rows]), 1)
         if num_codes:
-            code_counts += np.bincount(np.asarray(code)[counting], minlength=num_codes)
+            np.add.at(code_counts, (rows, np.asarray(code)[rows]), 1)
         obs, _, terminated, truncated, info = host_env.step(np.asarray(jax.random.split(step_key, num_envs)),
                                                             (option, continuous))  # fmt: skip
         done = np.asarray(terminated) | np.asarray(truncated)
@@ -173,8 +175,27 @@ def evaluate_on_host(policy, policy_carry, host_env, params, key: jax.Array, epi
     result = {
         "episodes": episodes,
         "episode": {name: np.array([float(episode[name]) for episode in episodes]) for name in numeric},
-        "option_counts": option_counts,
+        "option_counts": option_counts.sum(axis=0),
+        "env_option_counts": option_counts,
     }
     if num_codes:
-        result["code_counts"] = code_counts
+        result["code_counts"], result["env_code_counts"] = code_counts.sum(axis=0), code_counts
     return result
+
+
+def seed_batched_policy(policy, num_seeds: int):
+    """`policy` (the form of `make_policy_evaluate`) for S seeds at once on one host env of S * B envs: params with
+    the seed axis first, env s * B + b played by seed s, every array of the batch reshaped (S * B) <-> (S, B)."""
+
+    def split(x):
+        return None if x is None else jnp.reshape(x, (num_seeds, -1, *jnp.shape(x)[1:]))
+
+    def merge(x):
+        return None if x is None else jnp.reshape(x, (-1, *jnp.shape(x)[2:]))
+
+    def batched(params, obs, memory, episode_start, key):
+        outputs = jax.vmap(policy)(params, jax.tree.map(split, obs), split(memory), split(episode_start),
+                                   jax.random.split(key, num_seeds))  # fmt: skip
+        return tuple(merge(x) for x in outputs)
+
+    return batched

@@ -110,7 +110,7 @@ def test_recorder_copies_the_contract_fields():
     info["missiles"][0]["position_m"][0] = -1.0
     assert frame["ownship"]["position_m"][0] == pytest.approx(OWN_VELOCITY[0] * LAUNCH_FRAME)
     assert frame["missiles"][0]["position_m"][0] == pytest.approx(OWN_START[0] + OWN_VELOCITY[0] * LAUNCH_FRAME)
-    assert set(frame) == {"time_s", "ownship", "opponent", "missiles"}
+    assert set(frame) == {"time_s", "ownship", "opponent", "missiles", "options"}
     assert "missiles_left" not in frame["ownship"]
     assert recorder.episode is None and len(recorder.frames) == 1
 
@@ -224,3 +224,17 @@ def test_record_episode_stops_at_the_end_and_at_max_steps():
 
     frames, episode = replay.record_episode(env, policy, seed=3, max_steps=2)
     assert len(frames) == 3 and episode is None
+
+
+def test_option_events_are_read_from_the_env_texts_and_marked_in_the_acmi(tmp_path):
+    events = ["ownship fired missile 3", "opponent defeated missile 3 with a countermeasure",
+              "missile 3 of ownship missed", "ownship shot down opponent with the gun", "mid-air collision"]  # fmt: skip
+    assert replay.option_events(events) == [("ownship", "missile"), ("opponent", "countermeasure"), ("ownship", "gun")]
+    infos = [synthetic_info(step) for step in range(3)]
+    infos[1]["events"] = events[:2]
+    frames = [replay.frame_from_info(info) for info in infos]
+    assert [frame["options"] for frame in frames] == [[], [("ownship", "missile"), ("opponent", "countermeasure")], []]
+    lines = replay.acmi_lines(frames)
+    own, opp = (f"{replay.ACMI_IDS[name]:x}" for name in ("ownship", "opponent"))
+    assert f"0,Event=Message|{own}|missile" in lines and f"0,Event=Message|{opp}|countermeasure" in lines
+    assert replay.plot_tracks(tmp_path / "tracks.png", frames).stat().st_size > 0

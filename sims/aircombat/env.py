@@ -27,6 +27,11 @@ from sims.aircombat.opponents import PilotView, ScriptedPilot
 from sims.aircombat.scenarios import ScenarioConfig, get_scenario
 
 OWNSHIP, OPPONENT = "ownship", "opponent"
+# every `episode["end_cause"]` the env reports (see `_cause`): successes first, then the ownship's losses
+END_CAUSES = (
+    "opponent_shot_down_missile", "opponent_shot_down_gun", "opponent_crashed", "shot_down_missile", "shot_down_gun",
+    "crashed_floor", "crashed_overload", "crashed_nonfinite", "collision", "mutual_loss", "timeout",
+)  # fmt: skip
 
 
 def controls_from_action(a_c: np.ndarray) -> np.ndarray:

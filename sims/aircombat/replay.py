@@ -10,6 +10,8 @@ A frame (one per `add(info)`) is a plain dict:
         heading_rad, airspeed_mps (floats) and alive (bool).
     missiles: list of dicts with id (int), launcher ("ownship" | "opponent"), position_m (3,),
         velocity_mps (3,) (NEU), active (bool) and result (str).
+    options: list of (side, option) of the options executed in that step (`option_events` of info["events"]):
+        side "ownship" | "opponent", option "missile" | "gun" | "countermeasure".
 """
 
 from __future__ import annotations
@@ -58,7 +60,28 @@ def frame_from_info(info: dict) -> dict:
         }
         for missile in info.get("missiles", [])
     ]
+    frame["options"] = option_events(info.get("events", []))
     return frame
+
+
+# the env's event texts of an executed option (sims/aircombat/env.py `_execute`) -> the option's name
+OPTION_EVENTS = (("fired missile", "missile"), ("with a countermeasure", "countermeasure"), ("with the gun", "gun"))
+OPTION_MARKERS = {
+    "missile": ("^", "missile launch"),
+    "countermeasure": ("*", "countermeasure"),
+    "gun": ("P", "gun kill"),
+}
+
+
+def option_events(events: list[str]) -> list[tuple[str, str]]:
+    """(side, option) of every executed option among one step's event texts ("ownship fired missile 3", ...)."""
+    found = []
+    for text in events:
+        side = text.split(" ", 1)[0]
+        for phrase, option in OPTION_EVENTS:
+            if side in AIRCRAFT and phrase in text:
+                found.append((side, option))
+    return found
 
 
 class EpisodeRecorder:
@@ -194,6 +217,9 @@ def acmi_lines(frames: list[dict], origin: Origin = DEFAULT_ORIGIN, title: str =
                 line += f",Name=F-16,Type=Air+FixedWing,Color={COLORS[name]},Coalition={coalition},Pilot={name}"
                 introduced.add(object_id)
             lines.append(line)
+            for side, option in frame.get("options", []):  # Tacview shows messages on the object's timeline
+                if side == name:
+                    lines.append(f"0,Event=Message|{object_id:x}|{option}")
             if not aircraft["alive"]:  # last position where it was lost, then off the battlefield
                 lines += [f"0,Event=Destroyed|{object_id:x}|{name} lost", f"-{object_id:x}"]
                 removed.add(object_id)
@@ -267,9 +293,10 @@ def plot_tracks(
     """A 3-D picture of the episode as PNG (figsize * dpi pixels), written atomically. Returns the path.
 
     Aircraft tracks solid (ownship blue, opponent red), missile tracks dashed in their launcher's colour, start
-    (circle) and end (square) markers, a cross where an aircraft was lost. Axes in km: east, north, altitude.
-    East and north share one scale; altitude is stretched to at least a third of the box so that climbs show.
-    Uses matplotlib's object API on the Agg canvas (no pyplot, so no global figure state).
+    (circle) and end (square) markers, a cross where an aircraft was lost, and the executed options on the
+    track of the side that used them (missile launch triangle, countermeasure star, gun kill plus). Axes in km:
+    east, north, altitude. East and north share one scale; altitude is stretched to at least a third of the box
+    so that climbs show. Uses matplotlib's object API on the Agg canvas (no pyplot, so no global figure state).
     """
     figure = Figure(figsize=figsize, dpi=dpi)
     FigureCanvasAgg(figure)
@@ -291,6 +318,13 @@ def plot_tracks(
         label = None if launcher in labelled else f"{launcher} missiles"
         labelled.add(launcher)
         axes.plot(*track.T, color=PLOT_COLORS[launcher], linestyle="--", linewidth=1.0, label=label)
+    for option, (marker, label) in OPTION_MARKERS.items():
+        for name in AIRCRAFT:
+            points = [frame[name]["position_m"][[1, 0, 2]] / 1000.0 for frame in frames
+                      for side, used in frame.get("options", []) if side == name and used == option]  # fmt: skip
+            if points:
+                axes.scatter(*np.array(points).T, color=PLOT_COLORS[name], marker=marker, s=70, edgecolors="black",
+                             linewidths=0.6, zorder=11, label=f"{name} {label}")  # fmt: skip
     if everything:
         points = np.concatenate(everything)  # (N, 3) km
         low, high = points.min(axis=0), points.max(axis=0)

@@ -147,3 +147,21 @@ def curriculum_stage(progress: float, stages=CURRICULUM) -> ScenarioConfig:
         if progress >= start:
             current = scenario
     return current
+
+
+def curriculum_for(target: str | ScenarioConfig, stages=CURRICULUM) -> tuple[tuple[float, ScenarioConfig], ...]:
+    """The curriculum that ends in `target` ("easy" | "medium" | "hard" or one of their configs): `stages`'s
+    stages below the target's level, then the target from the start fraction of its level's stage.
+
+    Easy and Medium: pursuit without weapons for the first 30 % of training, then the target; Hard: pursuit,
+    neutral with weapons from 30 %, Hard from 70 % (`CURRICULUM`). Every algorithm gets the same schedule (our
+    reading of paper Sec. IV-B's "Training Details"; Easy, whose own geometry is the pursuit, starts unarmed).
+    """
+    target = get_scenario(target)
+    levels = {"easy": 0, "medium": 1, "hard": 2}
+    base = target.name.split("-")[0]
+    if base not in levels:
+        raise ValueError(f"no curriculum for scenario {target.name!r}: its name must start with one of "
+                         f"{sorted(levels)}")  # fmt: skip
+    cut = max(levels[base], 1)
+    return (*stages[:cut], (stages[cut][0], target))

@@ -1,0 +1,128 @@
+"""The air-combat experiment's config: `AirCombatConfig`, its presets, and their resolution and checks.
+
+The layering of `train` / `offpolicy` and the run-directory guard are experiments.config_layers' (shared with the
+maze). Presets:
+- `default`: the 2-core machine. 8 envs per seed (all seeds in one pool of 2 workers), 128-step rollouts, an MLP
+  over the 40 features (TART's K-step context carries the history), 1M env steps per seed.
+- `paper`: a many-core machine with a GPU: LAG's 1v1 scale (32 envs x 3000 steps per update, 4 epochs, 5
+  minibatches: shared/notes/host-training.md) and LAG's 1e8 env steps, the paper giving no air-combat budget.
+- `tiny`: seconds, for tests: 2 envs per seed, 8-step rollouts, 24-step episodes, in-process envs.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+from typing import Literal
+
+from experiments import config_layers
+from experiments.config_layers import Algo, ConfigError
+from sims.aircombat.scenarios import SCENARIOS
+from tart_jax.baselines.config import OffPolicyConfig
+from tart_jax.config import TrainConfig
+
+
+@dataclasses.dataclass(frozen=True)
+class AirCombatConfig:
+    """One air-combat experiment: several seeds of one algorithm on one scenario (paper Sec. IV-B)."""
+
+    seeds: int = 5  # independent training runs; seed i uses PRNGKey(seed + i)
+    scenario: Literal["easy", "medium", "hard"] = "easy"  # the target scenario (paper Sec. IV-B.3)
+    algo: Algo = "tart"  # algorithm of Table I (sets train switches; the last four are off-policy baselines)
+    total_steps: int | None = None  # env steps per seed (None: the preset's), rounded up to whole chunks
+    preset: Literal["default", "paper", "tiny"] = "default"  # the defaults this config started from
+    name: str | None = None  # run directory name under out_dir (None: "aircombat-<scenario>-<algo>")
+    out_dir: str = "runs"  # parent directory of run directories
+    resume: bool = False  # continue the run directory's latest checkpoint (a new run if it has none)
+    curriculum: bool = True  # train through scenarios.curriculum_for(scenario) (False: the target from the start)
+    max_steps: int | None = None  # episode horizon in agent steps for training and evaluation (None: 1800)
+    eval_every: int = 5  # chunks between validations (each one also saves a checkpoint)
+    eval_episodes: int = 16  # validation episodes per seed (evaluation pool 0)
+    test_episodes: int = 32  # test episodes per seed of the best checkpoints (evaluation pool 1)
+    replays_per_seed: int = 2  # test episodes per seed saved as ACMI + track PNG (a win and a loss where both occur)
+    num_workers: int | None = None  # pool worker processes (None: one per core; 0: in-process)
+    seed: int = 0  # base seed
+    train: TrainConfig = TrainConfig()  # trainer hyperparameters (the layering rule of config_layers applies)
+    offpolicy: OffPolicyConfig = OffPolicyConfig()  # the off-policy baselines' hyperparameters (the same rule)
+
+
+PRESETS: dict[str, dict] = {
+    "default": {
+        "total_steps": 1_000_000,
+        "eval_every": 12,  # 49k env steps per seed between validations: ~20 in the budget
+        "eval_episodes": 16,
+        "test_episodes": 32,
+        "train": {"num_envs": 8, "rollout_steps": 128, "updates_per_chunk": 4, "num_minibatches": 2, "nce_envs": 4},
+        "offpolicy": {"replay_size": 200_000, "learning_starts": 4096},
+    },
+    "paper": {
+        "total_steps": 100_000_000,
+        "eval_every": 5,
+        "eval_episodes": 64,
+        "test_episodes": 256,
+        "train": {
+            "num_envs": 32,
+            "rollout_steps": 3000,
+            "updates_per_chunk": 1,
+            "num_minibatches": 4,
+            "nce_envs": 8,
+            "entropy_coef_continuous": 0.001,
+        },  # fmt: skip
+        "offpolicy": {"replay_size": 1_000_000, "learning_starts": 96_000},
+    },
+    "tiny": {
+        "total_steps": 3 * 16,
+        "max_steps": 24,
+        "eval_every": 1,
+        "eval_episodes": 2,
+        "test_episodes": 2,
+        "num_workers": 0,
+        "train": {
+            "num_envs": 2,
+            "rollout_steps": 8,
+            "updates_per_chunk": 1,
+            "num_epochs": 1,
+            "num_minibatches": 1,
+            "nce_envs": 2,
+            "warmup_updates": 1,
+            "hidden": 32,
+            "state_dim": 32,
+        },  # fmt: skip
+        "offpolicy": {
+            "replay_size": 256,
+            "replay_batch": 8,
+            "learning_starts": 16,
+            "gradient_steps": 1,
+            "hidden": 32,
+            "vae_pretrain_steps": 2,
+            "lsc_samples": 16,
+        },  # fmt: skip
+    },
+}
+# fields that do not change what a run computes: they may differ between a run and its --resume
+RESUMABLE_FIELDS = ("resume", "total_steps", "out_dir", "num_workers", "replays_per_seed", "test_episodes")
+
+
+def preset_config(preset: str = "default", **fields) -> AirCombatConfig:
+    """The AirCombatConfig of `preset` with `fields` on top (`train` may be a TrainConfig or a dict of fields)."""
+    return config_layers.preset_config(AirCombatConfig, PRESETS, preset, **fields)
+
+
+def resolve(config: AirCombatConfig) -> AirCombatConfig:
+    """Fill the None fields, apply the layering rule and validate everything (ConfigError naming the field)."""
+    preset = preset_config(config.preset)
+    total_steps = preset.total_steps if config.total_steps is None else config.total_steps
+    config_layers.check_at_least(1, seeds=config.seeds, eval_every=config.eval_every, total_steps=total_steps,
+                                 eval_episodes=config.eval_episodes, test_episodes=config.test_episodes,
+                                 max_steps=config.max_steps)  # fmt: skip
+    config_layers.check_at_least(0, replays_per_seed=config.replays_per_seed, num_workers=config.num_workers)
+    if config.scenario not in SCENARIOS:
+        raise ConfigError(f"scenario must be one of {sorted(SCENARIOS)}, got {config.scenario!r}")
+    name = config_layers.check_name(config.name or f"aircombat-{config.scenario}-{config.algo}")
+    train, offpolicy = config_layers.resolve_sections(config, preset)
+    return dataclasses.replace(config, total_steps=total_steps, name=name, train=train, offpolicy=offpolicy)
+
+
+def check_run_dir(config: AirCombatConfig, run_dir: Path) -> None:
+    """Refuse to overwrite a run with checkpoints unless resuming; on resume, the config must match."""
+    config_layers.check_run_dir(config, run_dir, RESUMABLE_FIELDS)
