@@ -188,10 +188,11 @@ def seed_batched_policy(policy, num_seeds: int):
     the seed axis first, env s * B + b played by seed s, every array of the batch reshaped (S * B) <-> (S, B)."""
 
     def split(x):
-        return None if x is None else jnp.reshape(x, (num_seeds, -1, *jnp.shape(x)[1:]))
+        # explicit sizes: -1 cannot be inferred for a memory of width 0 (the baselines')
+        return None if x is None else jnp.reshape(x, (num_seeds, jnp.shape(x)[0] // num_seeds, *jnp.shape(x)[1:]))
 
     def merge(x):
-        return None if x is None else jnp.reshape(x, (-1, *jnp.shape(x)[2:]))
+        return None if x is None else jnp.reshape(x, (jnp.shape(x)[0] * jnp.shape(x)[1], *jnp.shape(x)[2:]))
 
     def batched(params, obs, memory, episode_start, key):
         outputs = jax.vmap(policy)(params, jax.tree.map(split, obs), split(memory), split(episode_start),

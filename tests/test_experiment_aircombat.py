@@ -1,0 +1,198 @@
+"""The air-combat experiment entry point at the tiny preset (2 envs per seed in-process, 24-step episodes): every
+output, the replay files, --resume against an uninterrupted run, every --algo, bad input failing before any
+pool starts, the NaN guard, and the curriculum's schedule and the evaluation scenario."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+pytest.importorskip("jsbsim")
+
+from experiments import aircombat as experiment  # noqa: E402
+from experiments.aircombat_config import preset_config  # noqa: E402
+from experiments.config_layers import ConfigError  # noqa: E402
+from sims.aircombat import scenarios  # noqa: E402
+
+TINY = ["--preset", "tiny", "--seeds", "2"]  # 3 chunks of 1 update of 2 envs x 8 steps, val every chunk
+OUTPUTS = (
+    "config.json", "curves.npz", "curves.csv", "eval.npz", "eval.csv", "final_metrics.npz", "final_metrics.csv",
+    "summary.json", "learning_curve.png", "replays/replays.json",
+)  # fmt: skip
+PAPER_METRICS = (
+    "success", "tte", "spe", "missiles_fired", "missiles_hit", "countermeasures_used", "countermeasures_effective",
+    "gun_kills", "option_share_1", "code_perplexity", "end_timeout",
+)  # fmt: skip
+
+
+def run(out_dir, name: str, *args: str) -> dict:
+    return experiment.main([*TINY, "--out-dir", str(out_dir), "--name", name, *args])
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    """An uninterrupted tiny run, with the scenarios every pool was built for."""
+    out_dir = tmp_path_factory.mktemp("aircombat")
+    built = {"training": [], "evaluation": []}
+    with pytest.MonkeyPatch.context() as patch:
+        for kind, name in (("training", "make_host_env"), ("evaluation", "make_evaluation_env")):
+            original = getattr(experiment, name)
+
+            def recording(scenario, *args, _original=original, _kind=kind, **kw):
+                built[_kind].append(scenario)
+                return _original(scenario, *args, **kw)
+
+            patch.setattr(experiment, name, recording)
+        summary = run(out_dir, "reference")
+    return out_dir, summary, built
+
+
+@pytest.mark.timeout(300)
+def test_cli_writes_every_output_and_the_replays_parse(reference):
+    out_dir, summary, _ = reference
+    run_dir = out_dir / "reference"
+    for name in OUTPUTS:
+        assert (run_dir / name).stat().st_size > 0, name
+    assert summary == json.loads((run_dir / "summary.json").read_text())
+    assert summary["scenario"] == "easy" and summary["chunks"] == 3 and summary["env_steps_per_seed"] == 48
+    assert summary["curriculum"] == [[0, "curriculum-pursuit"], [1, "easy"]]
+    for metric in PAPER_METRICS:
+        assert len(summary["test"][metric]["per_seed"]) == 2, metric
+    assert summary["test"]["tte"]["mean"] == 24.0 or summary["test"]["success"]["mean"] > 0  # 1800 -> 24 on failure
+    ends = sum(summary["test"][f"end_{cause}"]["mean"] for cause in experiment.END_CAUSES)
+    assert ends == pytest.approx(1.0)
+    final = np.load(run_dir / "final_metrics.npz")
+    assert final["seed"].tolist() == [0, 1] and final["success"].shape == (2,)
+    curves = np.load(run_dir / "curves.npz")
+    assert curves["loss_total"].shape == (2, 3) and np.isfinite(curves["loss_total"]).all()
+    assert np.load(run_dir / "eval.npz")["success"].shape == (2, 3)
+
+    replays = json.loads((run_dir / "replays" / "replays.json").read_text())["replays"]
+    assert len(replays) == 4 and {record["seed"] for record in replays} == {0, 1}
+    assert all(record["matches_test"] for record in replays)  # the replay re-flies the test episode
+    for record in replays:
+        acmi = (run_dir / "replays" / f"{record['file']}.acmi").read_text().splitlines()
+        assert acmi[:2] == ["FileType=text/acmi/tacview", "FileVersion=2.1"]
+        frames = [line for line in acmi if line.startswith("#")]
+        assert len(frames) == record["episode"]["length"] + 1  # the reset frame, then one per step
+        assert any(line.startswith("101,T=") for line in acmi) and any(line.startswith("102,T=") for line in acmi)
+        assert (run_dir / "replays" / f"{record['file']}.png").read_bytes()[:4] == b"\x89PNG"
+
+
+@pytest.mark.timeout(300)
+def test_training_follows_the_curriculum_and_evaluation_flies_the_armed_target(reference):
+    _, _, built = reference
+    assert [scenario.name for scenario in built["training"]] == ["curriculum-pursuit", "easy"]
+    assert not built["training"][0].ownship_weapons.missiles_enabled
+    assert len(built["evaluation"]) == 2  # the validation pool, then the test pool
+    for scenario in built["evaluation"]:
+        assert scenario.name == "easy" and scenario.max_steps == 24
+        weapons = scenario.ownship_weapons
+        assert weapons.missiles_enabled and weapons.gun_enabled and weapons.countermeasures_enabled
+
+
+@pytest.mark.timeout(60)
+def test_curriculum_stages_by_progress():
+    config = preset_config("default", scenario="hard")
+    schedule = experiment.stages(config, 10)
+    assert [(first, scenario.name) for first, scenario in schedule] == [
+        (0, "curriculum-pursuit"), (3, "curriculum-neutral"), (7, "hard")]  # fmt: skip
+    names = [experiment.stage_at(schedule, chunk).name for chunk in (0, 2, 3, 6, 7, 9)]
+    assert names == ["curriculum-pursuit"] * 2 + ["curriculum-neutral"] * 2 + ["hard"] * 2
+    assert scenarios.curriculum_stage(0.5).name == "curriculum-neutral"
+    assert [s.name for _, s in experiment.stages(preset_config("default", scenario="medium"), 10)] == [
+        "curriculum-pursuit", "medium"]  # fmt: skip
+    flat = experiment.stages(preset_config("default", scenario="medium", curriculum=False), 10)
+    assert [(first, scenario.name) for first, scenario in flat] == [(0, "medium")]
+    short = experiment.stages(preset_config("tiny"), 3)
+    assert all(scenario.max_steps == 24 for _, scenario in short)
+    with pytest.raises(ValueError, match="no curriculum for scenario"):
+        scenarios.curriculum_for(scenarios.ScenarioConfig("custom", scenarios.Geometry(), scenarios.EVADER))
+
+
+@pytest.mark.timeout(300)
+def test_resume_continues_to_the_uninterrupted_curves(reference, capsys):
+    out_dir, summary, _ = reference
+    run(out_dir, "resumed", "--total-steps", "32")  # 2 of the 3 chunks
+    resumed = run(out_dir, "resumed", "--total-steps", "48", "--resume")
+    assert "resumed from checkpoint 2" in capsys.readouterr().out
+    for name in ("curves.npz", "eval.npz", "final_metrics.npz"):
+        expected, got = np.load(out_dir / "reference" / name), np.load(out_dir / "resumed" / name)
+        assert sorted(expected) == sorted(got)
+        for key in expected:
+            np.testing.assert_array_equal(got[key], expected[key], err_msg=f"{name}: {key}")
+    assert resumed["test"] == summary["test"]
+
+
+@pytest.mark.timeout(600)
+@pytest.mark.parametrize("algo", ["tart-no-nce", "tart-no-vq", "hppo", "paddpg", "pdqn", "mpdqn", "hyar"])
+def test_every_algo_trains_and_is_tested(algo, tmp_path):
+    summary = experiment.main(["--preset", "tiny", "--seeds", "1", "--algo", algo, "--total-steps", "16",
+                               "--replays-per-seed", "1", "--out-dir", str(tmp_path)])  # fmt: skip
+    assert summary["algo"] == algo and summary["chunks"] == 1
+    assert 0.0 <= summary["test"]["success"]["mean"] <= 1.0
+    assert all(np.isfinite(stat["mean"]) for stat in summary["test"].values())
+    assert (tmp_path / f"aircombat-easy-{algo}" / "replays" / "replays.json").exists()
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--seeds", "0"], "seeds must be >= 1"),
+        (["--max-steps", "0"], "max_steps must be >= 1"),
+        (["--test-episodes", "0"], "test_episodes must be >= 1"),
+        (["--replays-per-seed", "-1"], "replays_per_seed must be >= 0"),
+        (["--num-workers", "-1"], "num_workers must be >= 0"),
+        (["--train.num-minibatches", "3"], "num_envs = 2 is not divisible by num_minibatches = 3"),
+        (["--name", ".."], "name must be a plain directory name"),
+    ],
+)
+def test_bad_input_fails_before_any_pool_starts(args, message, tmp_path, monkeypatch, capsys):
+    def no_pool(*args, **kw):
+        raise AssertionError("a pool was started before the config was checked")
+
+    monkeypatch.setattr(experiment, "make_host_env", no_pool)
+    monkeypatch.setattr(experiment, "make_evaluation_env", no_pool)
+    with pytest.raises(SystemExit) as exit_info:
+        experiment.main([*TINY, "--out-dir", str(tmp_path), *args])
+    assert exit_info.value.code == 2 and message in capsys.readouterr().err
+
+
+@pytest.mark.timeout(60)
+def test_unknown_scenario_or_algo_is_a_cli_error(capsys):
+    for flag, value in (("--scenario", "expert"), ("--algo", "dqn")):
+        with pytest.raises(SystemExit) as exit_info:
+            experiment.main([*TINY, flag, value])
+        assert exit_info.value.code == 2 and value in capsys.readouterr().err
+
+
+@pytest.mark.timeout(300)
+def test_an_existing_run_needs_resume_and_a_nan_loss_stops_keeping_the_checkpoint(reference, monkeypatch, capsys):
+    out_dir, _, _ = reference
+    with pytest.raises(SystemExit) as exit_info:
+        run(out_dir, "reference")
+    assert exit_info.value.code == 2 and "already holds checkpoints" in capsys.readouterr().err
+
+    make_session = experiment.make_session
+
+    def poisoned(config, host_env):
+        session = make_session(config, host_env)
+
+        def update(state):
+            state, metrics = session.update(state)
+            if int(np.asarray(state.learner.update).max()) >= 2:  # the second update's loss becomes NaN
+                metrics = dict(metrics) | {"loss_total": metrics["loss_total"] * np.nan}
+            return state, metrics
+
+        return session._replace(update=update)
+
+    monkeypatch.setattr(experiment, "make_session", poisoned)
+    with pytest.raises(SystemExit) as exit_info:
+        run(out_dir, "poisoned")
+    assert exit_info.value.code == 1 and "loss_total is not finite" in capsys.readouterr().err
+    assert (out_dir / "poisoned" / "checkpoints" / "1").is_dir()  # the good first chunk's checkpoint is kept
+    with pytest.raises(ConfigError):
+        experiment.resolve(preset_config("tiny", scenario="expert"))
