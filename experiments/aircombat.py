@@ -20,10 +20,14 @@ config_layers, experiments.outputs, experiments.progress, experiments.reporting)
   every env's context restarts (the host driver's `resume`), as a resumed run must do, so a run resumed from
   a checkpoint computes the same curves as one that was never interrupted. The episodes in flight there are
   cut as truncations (bootstrapped), like a curriculum stage change.
-- **Replays**: each seed's best checkpoint re-flies `replays_per_seed` of its test episodes (a win and a loss
-  where both occur) in one in-process env, written as Tacview ACMI and a 3-D track PNG with the option events
-  marked (replays/). Batch-1 inference may round differently from the batched test, so a replay records its
-  own outcome and whether it matches the test episode's.
+- **Policy at evaluation** (`--eval-policy`): `sample` (default) plays the trained stochastic policy, `greedy`
+  its argmax a_d and mean a_c; the off-policy baselines always play their own greedy policy. Our choice, measured:
+  on Easy the greedy TART policy never fired (option_share_1 = 0, success 0) while its sampled rollouts won 50-100 %
+  of their episodes: a missile is one step of an engagement, which a per-step argmax never picks.
+- **Replays**: `replays_per_seed` of each seed's test episodes (a win and a loss where both occur) are played
+  again on a fresh test pool that keeps those envs' step infos (`EnvPool.record`): the same episodes, checked
+  against the test's (`matches_test`), written as Tacview ACMI and a 3-D track PNG with the option events
+  marked (replays/).
 
 Outputs in `<out_dir>/<name>/`: config.json, curves.npz/csv, eval.npz/csv, final_metrics.npz/csv,
 summary.json, learning_curve.png, replays/ and checkpoints/ (orbax, at every validation).
@@ -45,7 +49,7 @@ from experiments.aircombat_config import PRESETS, AirCombatConfig, check_run_dir
 from experiments.progress import NonFiniteError, Progress, check_finite
 from sims.aircombat import scenarios
 from sims.aircombat.env import END_CAUSES
-from sims.aircombat.host_env import evaluation_seed, make_evaluation_env, make_host_env
+from sims.aircombat.host_env import make_evaluation_env, make_host_env
 from sims.aircombat.pool import PoolTimeoutError
 from sims.aircombat.pool_worker import WorkerError
 from tart_jax import baselines, host_driver, ppo
@@ -147,7 +151,7 @@ def make_session(config: AirCombatConfig, host_env) -> HostSession:
         learner, carry, metrics = trainer.update(state.learner, state.carry)
         return PPOState(learner, carry), metrics
 
-    policy, _ = evaluation.tart_policy(train, host_env, 1)
+    policy, _ = evaluation.tart_policy(train, host_env, 1, deterministic=config.eval_policy == "greedy")
     return HostSession(
         lambda keys: PPOState(*trainer.init(keys)), update,
         lambda state: PPOState(state.learner, trainer.resume(state.carry)), lambda: PPOState(*trainer.template()),
@@ -235,7 +239,8 @@ def run(config: AirCombatConfig) -> dict:
         checkpointer.close()
     with make_eval_env(TEST_POOL, config.test_episodes) as test_env:
         summaries, result = evaluate_seeds(config, session, test_env, progress.best_params, config.test_episodes)
-    replays = write_replays(config, session, progress.best_params, result, run_dir / "replays")
+    replays = write_replays(config, session, progress.best_params, result,
+                            lambda: make_eval_env(TEST_POOL, config.test_episodes), run_dir / "replays")  # fmt: skip
     statistics = outputs.write_final_metrics(run_dir, config, summaries, LEADING_METRICS)
     split = f"test episodes (evaluation pool {TEST_POOL}, {config.test_episodes} per seed)"
     return outputs.write_summary(
@@ -302,44 +307,38 @@ def same_episode(replayed: dict, tested: dict, rtol: float = 1e-5) -> bool:
                for a, b in ((replayed[k], tested[k]) for k in replayed))  # fmt: skip
 
 
-def write_replays(config: AirCombatConfig, session: HostSession, params, result: dict, directory: Path) -> list:
-    """Re-fly the picked test episodes of every seed's best checkpoint (module docstring) -> their records."""
-    from sims.aircombat.env import AirCombatEnv
+def write_replays(config: AirCombatConfig, session: HostSession, params, result: dict, make_test_env: Callable,
+                  directory: Path) -> list:  # fmt: skip
+    """Replays of the picked test episodes of every seed's best checkpoint (module docstring) -> their records."""
     from sims.aircombat.replay import EpisodeRecorder, plot_tracks, write_acmi
 
     if config.replays_per_seed == 0:
         return []
-    directory.mkdir(parents=True, exist_ok=True)
-    policy = jax.jit(session.policy)
-    env = AirCombatEnv(target_scenario(config))
-    records = []
+    episodes = config.test_episodes
+    picks = {}  # env index of the test pool -> (seed, test episode)
     for seed in range(config.seeds):
-        seed_params = jax.tree.map(lambda x, seed=seed: x[seed], params)
-        first = seed * config.test_episodes
-        episodes = result["episodes"][first : first + config.test_episodes]
-        for index in pick_replays(episodes, config.replays_per_seed):
-            env_seed = evaluation_seed(TEST_POOL) + first + index  # the pool's env i starts from seed + i
-            recorder, key = EpisodeRecorder(), jax.random.PRNGKey(env_seed)
-            features, info = env.reset(seed=env_seed)
+        for index in pick_replays(result["episodes"][seed * episodes : (seed + 1) * episodes], config.replays_per_seed):
+            picks[seed * episodes + index] = (seed, index)
+    with make_test_env() as test_env:  # the test again, the picked envs' infos kept
+        test_env.record(sorted(picks))
+        evaluate_seeds(config, session, test_env, params, episodes)
+        recordings = test_env.recordings
+    directory.mkdir(parents=True, exist_ok=True)
+    records = []
+    for env_index, (seed, index) in sorted(picks.items()):
+        recorder = EpisodeRecorder()
+        for info in recordings[env_index]:  # the reset's info, then every step's up to the episode's end
             recorder.add(info)
-            memory, start = initial_memory(config, 1), np.ones(1, bool)
-            while True:
-                obs = {"features": features[None], "action_mask": info["action_mask"][None]}
-                option, continuous, _, memory = policy(seed_params, obs, memory, start, key)
-                features, _, terminated, truncated, info = env.step((int(option[0]), np.asarray(continuous[0])))
-                recorder.add(info)
-                start = np.zeros(1, bool)
-                if terminated or truncated:
-                    break
-            episode = recorder.episode
-            outcome = "win" if episode["success"] else "loss"
-            stem = f"seed{config.seed + seed}-test{index:03d}-{outcome}"
-            title = f"{config.name} seed {config.seed + seed}, test episode {index}: {outcome} ({episode['end_cause']})"
-            write_acmi(directory / f"{stem}.acmi", recorder.frames, title=title)
-            plot_tracks(directory / f"{stem}.png", recorder.frames, title=title)
-            records.append({"seed": config.seed + seed, "test_episode": index, "env_seed": env_seed, "file": stem,
-                            "episode": episode, "matches_test": same_episode(episode, episodes[index])})  # fmt: skip
-    env.close()
+            if "episode" in info:
+                break
+        episode, tested = recorder.episode, result["episodes"][env_index]
+        outcome = "win" if episode["success"] else "loss"
+        stem = f"seed{config.seed + seed}-test{index:03d}-{outcome}"
+        title = f"{config.name} seed {config.seed + seed}, test episode {index}: {outcome} ({episode['end_cause']})"
+        write_acmi(directory / f"{stem}.acmi", recorder.frames, title=title)
+        plot_tracks(directory / f"{stem}.png", recorder.frames, title=title)
+        records.append({"seed": config.seed + seed, "test_episode": index, "file": stem, "episode": episode,
+                        "matches_test": same_episode(episode, tested)})  # fmt: skip
     reporting.write_json({"replays": records}, directory / "replays.json")
     return [{key: record[key] for key in ("seed", "test_episode", "file", "matches_test")} for record in records]
 

@@ -38,6 +38,8 @@ class AirCombatConfig:
     max_steps: int | None = None  # episode horizon in agent steps for training and evaluation (None: 1800)
     eval_every: int = 5  # chunks between validations (each one also saves a checkpoint)
     eval_episodes: int = 16  # validation episodes per seed (evaluation pool 0)
+    # the PPO family's evaluation policy: the trained stochastic one, or argmax a_d and mean a_c (experiments.aircombat)
+    eval_policy: Literal["sample", "greedy"] = "sample"
     test_episodes: int = 32  # test episodes per seed of the best checkpoints (evaluation pool 1)
     replays_per_seed: int = 2  # test episodes per seed saved as ACMI + track PNG (a win and a loss where both occur)
     num_workers: int | None = None  # pool worker processes (None: one per core; 0: in-process)

@@ -59,6 +59,7 @@ class PoolHostEnv:
 
     def __init__(self, pool: EnvPool, use_keys: bool = True):
         self.pool, self.use_keys = pool, use_keys
+        self.recordings: dict[int, list[dict]] = {}
         self.num_envs = pool.num_envs
         box = pool.single_action_space[1]
         num_options = int(pool.single_action_space[0].n)
@@ -70,11 +71,22 @@ class PoolHostEnv:
             observation, num_options, pool.action_dim, tuple(map(float, box.low)), tuple(map(float, box.high))
         )
 
+    def record(self, indices) -> None:
+        """Keep every info of envs `indices` from now on in `recordings` (env index -> [info, ...], the reset's
+        first): for replays of evaluation episodes (`EnvPool.record`)."""
+        self.pool.record(indices)
+        self.recordings: dict[int, list[dict]] = {int(i): [] for i in indices}
+
+    def _keep(self, pool_info: dict) -> None:
+        for index, info in pool_info.get("recorded", ()):
+            self.recordings[index].append(info)
+
     def reset(self, keys: np.ndarray | None = None) -> dict:
         """Start every env's episode, env i from `seed_from_keys(keys)` + i, or from the pool's seed + i where the
         env does not use keys (evaluation) or none are given."""
         seed = seed_from_keys(keys) if self.use_keys and keys is not None else self.pool.seed
         obs, info = self.pool.reset(seed=seed)
+        self._keep(info)
         return {FEATURES: obs, ACTION_MASK: info["action_mask"]}
 
     def step(self, keys: Any, action: tuple[np.ndarray, np.ndarray]):
@@ -85,6 +97,7 @@ class PoolHostEnv:
         features, reward, terminated, truncated, pool_info = self.pool.step(
             np.asarray(option, np.int64), np.asarray(continuous, np.float32)
         )
+        self._keep(pool_info)
         mask = pool_info["action_mask"]
         success = np.zeros(self.num_envs, np.float32)
         episode_return = np.zeros(self.num_envs, np.float32)

@@ -137,6 +137,7 @@ class EnvPool:
         self._polite = [True]  # cleared when a worker may be stuck, so close() does not wait on it
         self._broken: str | None = None
         self._has_reset = False
+        self._recording = False
         self._last_obs = np.zeros((n, d), np.float32)
         if num_workers == 0:
             self._arrays = layout_views(bytearray(nbytes), self._layout)
@@ -175,13 +176,15 @@ class EnvPool:
         with self._guard("reset"):
             if self._runner is not None:
                 self._runner.reset(self._arrays, seeds)
-                restarted = []
+                restarted, recorded = [], self._runner.take_recorded()
             else:
                 blocks = [None if seeds is None else seeds[w.first : w.first + w.count] for w in self._workers]
-                restarted = self._command("reset", blocks)[1]
+                replies, restarted = self._command("reset", blocks)
+                recorded = [item for reply in replies if reply for item in reply[1]]
         obs = self._arrays["obs"].copy()
         self._last_obs = obs.copy()
-        return obs, {"action_mask": self._arrays["action_mask"].copy(), "restarted": restarted}
+        info = {"action_mask": self._arrays["action_mask"].copy(), "restarted": restarted}
+        return obs, info | ({"recorded": recorded} if self._recording else {})
 
     def step(self, a_d: np.ndarray, a_c: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict]:
         """Step every env once with a_d (N,) int and a_c (N, C) float32, auto-resetting the ended ones.
@@ -199,10 +202,11 @@ class EnvPool:
         arrays["a_d"][:], arrays["a_c"][:] = a_d, a_c
         with self._guard("step"):
             if self._runner is not None:
-                episodes, restarted = self._runner.step(arrays), []
+                episodes, restarted, recorded = self._runner.step(arrays), [], self._runner.take_recorded()
             else:
                 replies, restarted = self._command("step", [None] * len(self._workers))
-                episodes = [episode for reply in replies if reply for episode in reply]
+                episodes = [episode for reply in replies if reply for episode in reply[0]]
+                recorded = [item for reply in replies if reply for item in reply[1]]
                 # a restarted env's row holds its fresh reset; mark the cut as a truncation (class docstring)
                 arrays["reward"][restarted] = 0.0
                 arrays["terminated"][restarted] = False
@@ -216,7 +220,24 @@ class EnvPool:
             "episodes": sorted(episodes, key=lambda item: item[0]),
             "restarted": restarted,
         }
+        if self._recording:
+            info["recorded"] = recorded
         return obs, arrays["reward"].copy(), arrays["terminated"].copy(), arrays["truncated"].copy(), info
+
+    def record(self, indices) -> None:
+        """Keep the full step infos of envs `indices` (others: none) from the next call on: reset's and step's info
+        then hold "recorded", [(env index, the env's info)] in the order they happened (a step that ends an
+        episode adds the next episode's reset info after it). For replays; a restarted worker records nothing."""
+        self._check_usable()
+        indices = sorted({int(i) for i in indices})
+        if any(not 0 <= i < self.num_envs for i in indices):
+            raise ValueError(f"record: env indices must lie in [0, {self.num_envs}), got {indices}")
+        with self._guard("record"):
+            if self._runner is not None:
+                self._runner.record = set(indices)
+            else:
+                self._command("record", [indices] * len(self._workers))
+        self._recording = bool(indices)
 
     def close(self) -> None:
         """Stop the workers (terminating stragglers), close the envs and unlink the shared memory; idempotent."""

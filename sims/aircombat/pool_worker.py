@@ -56,6 +56,8 @@ class EnvRunner:
 
     def __init__(self, env_fn: Callable[[], gymnasium.Env], first: int, count: int):
         self.first = first
+        self.record: set[int] = set()  # env indices whose step infos are kept (replays)
+        self.recorded: list[tuple[int, dict]] = []  # (env index, info) of those envs since `take_recorded`
         self.envs = []
         for index in range(first, first + count):
             with blame(index):
@@ -67,6 +69,7 @@ class EnvRunner:
             with blame(self.first + k):
                 obs, info = env.reset(seed=None if seeds is None else seeds[k])
                 write_first(arrays, self.first + k, obs, info)
+                self._keep(self.first + k, info)
 
     def step(self, arrays: dict[str, np.ndarray]) -> list[tuple[int, dict]]:
         """Step each env with its row of a_d / a_c, auto-resetting. -> [(env_index, info["episode"])] of the ended."""
@@ -81,11 +84,22 @@ class EnvRunner:
                 arrays["reward"][index] = reward
                 arrays["terminated"][index] = terminated
                 arrays["truncated"][index] = truncated
+                self._keep(index, info)
                 if terminated or truncated:
                     episodes.append((index, dict(info.get("episode", {}))))
                     obs, info = env.reset()
+                    self._keep(index, info)  # the next episode's first info
                 write_first(arrays, index, obs, info)
         return episodes
+
+    def _keep(self, index: int, info: dict) -> None:
+        if index in self.record:
+            self.recorded.append((index, info))
+
+    def take_recorded(self) -> list[tuple[int, dict]]:
+        """The kept (env index, info) pairs since the last call, in the order they happened."""
+        recorded, self.recorded = self.recorded, []
+        return recorded
 
     def close(self) -> None:
         """Close every env."""
@@ -113,8 +127,12 @@ def worker_main(conn, env_fn, shm_name: str, layout: Layout, first: int, count: 
             command, payload = conn.recv()
             if command == "close":
                 break
+            if command == "record":
+                runner.record = set(payload)
+                conn.send(("ok", None))
+                continue
             reply = runner.reset(arrays, payload) if command == "reset" else runner.step(arrays)
-            conn.send(("ok", reply))
+            conn.send(("ok", (reply, runner.take_recorded())))
     except WorkerError as error:
         conn.send(("error", (error.env_index, error.traceback_text)))
     except (EOFError, KeyboardInterrupt):
