@@ -190,3 +190,40 @@ def test_air_combat_pool_matches_single_envs(num_workers):
         pooled, actions_d, actions_c = pool_rollout(pool, 40)
     single = single_rollout(functools.partial(air_combat_env, scenario="easy"), SEED, actions_d, actions_c)
     assert_same_run(pooled, single, ())
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize("num_workers", [0, 2])
+def test_recorded_envs_return_every_info_in_order(num_workers):
+    """EnvPool.record: the picked envs' reset and step infos, as a single env gives them (auto-resets included)."""
+    picked, rng = [1, 3], np.random.default_rng(0)
+    actions = [(rng.integers(0, 2, NUM_ENVS), rng.uniform(0, 1, (NUM_ENVS, 4)).astype(np.float32))
+               for _ in range(NUM_STEPS)]  # fmt: skip
+    with EnvPool(ToyEnv, NUM_ENVS, num_workers=num_workers, seed=SEED, timeout_s=10.0) as pool:
+        with pytest.raises(ValueError, match="record: env indices"):
+            pool.record([NUM_ENVS])
+        pool.record(picked)
+        _, info = pool.reset()
+        recorded = list(info["recorded"])
+        for a_d, a_c in actions:
+            recorded += pool.step(a_d, a_c)[4]["recorded"]
+        pool.record([])
+        assert "recorded" not in pool.step(*actions[0])[4]
+    expected = []
+    for index in picked:
+        env = ToyEnv()
+        infos = [env.reset(seed=SEED + index)[1]]
+        for a_d, a_c in actions:
+            _, _, terminated, truncated, info = env.step((int(a_d[index]), a_c[index]))
+            infos.append(info)
+            if terminated or truncated:
+                infos.append(env.reset()[1])
+        expected.append(infos)
+    for index, infos in zip(picked, expected, strict=True):
+        got = [info for i, info in recorded if i == index]
+        assert len(got) == len(infos) > NUM_STEPS  # at least one auto-reset's info
+        for mine, theirs in zip(got, infos, strict=True):
+            assert mine.keys() == theirs.keys()
+            np.testing.assert_array_equal(mine["action_mask"], theirs["action_mask"])
+            same = ("return", "length")  # not the process facts (pid, whether JAX is loaded)
+            assert [mine.get("episode", {}).get(k) for k in same] == [theirs.get("episode", {}).get(k) for k in same]

@@ -343,6 +343,7 @@ def test_update_vmaps_over_seeds(learned):
     assert new_state.steps.shape == (2,) and metrics["loss_total"].shape == (2,)
 
 
+@pytest.mark.slow  # the bandit test checks learning in CI; this one adds the two-step credit (-m slow)
 @pytest.mark.timeout(900)
 def test_solves_the_markov_two_step_probe():
     """show_context=True: with c hidden at step 2 the one-step TD target averages over contexts (0.23-0.36

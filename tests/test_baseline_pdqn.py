@@ -291,6 +291,7 @@ def test_solves_hybrid_bandit(algo):
     assert count >= LEARNING_PASSES, message
 
 
+@pytest.mark.slow  # the bandit test checks learning in CI; this one adds the two-step credit (-m slow)
 @pytest.mark.timeout(600)
 @pytest.mark.parametrize("algo", ["pdqn", "mpdqn"])
 def test_solves_the_markov_two_step_probe(algo):
