@@ -15,7 +15,7 @@ config_layers, experiments.outputs, experiments.progress, experiments.reporting)
   scenario with every weapon on.
 - **Validation and test** play evaluation pools 0 and 1 (`sims.aircombat.host_env.evaluation_seed`): start
   geometries seeded from 2**31 and from 2**31 + 2**20 on, apart from each other and from every training seed;
-  every validation replays the same episodes. Greedy policy, one episode per env.
+  every validation replays the same episodes, one episode per env.
 - **Episodes end at every checkpoint** (our choice): after each validation the training pool is reset and
   every env's context restarts (the host driver's `resume`), as a resumed run must do, so a run resumed from
   a checkpoint computes the same curves as one that was never interrupted. The episodes in flight there are
@@ -284,7 +284,8 @@ def train_chunks(config: AirCombatConfig, session: HostSession, host_env: Staged
             better = progress.add_validation(summaries, host_state.params, time_metric="tte")
             progress.save(checkpointer, host_state)
             title = f"{config.name}: {config.algo} on {config.scenario}, {config.seeds} seeds"
-            outputs.write_training_outputs(run_dir, config, progress, title)
+            policy = "greedy" if config.algo in baselines.OFF_POLICY_ALGORITHMS else config.eval_policy
+            outputs.write_training_outputs(run_dir, config, progress, title, policy=f"{policy} policy")
             marks = " ".join(f"{s['success']:.2f}{'*' if b else ''}" for s, b in zip(summaries, better, strict=True))
             print(f"  val success per seed {marks} (* new best), checkpoint {progress.chunk}")
             fresh = True  # episodes end at every checkpoint (module docstring)

@@ -40,7 +40,7 @@ def progress_line(
     )
 
 
-def write_training_outputs(run_dir: Path, config, progress: Progress, title: str) -> None:
+def write_training_outputs(run_dir: Path, config, progress: Progress, title: str, policy: str = "greedy") -> None:
     """curves.npz/csv, eval.npz/csv and learning_curve.png from the progress so far."""
     batch_size = config.train.batch_size
     updates = np.arange(1, next(iter(progress.curves.values())).shape[1] + 1)
@@ -58,6 +58,7 @@ def write_training_outputs(run_dir: Path, config, progress: Progress, title: str
         progress.evals["success"],
         run_dir / "learning_curve.png",
         title=title,
+        policy=policy,
     )
 
 

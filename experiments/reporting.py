@@ -139,8 +139,9 @@ def plot_learning_curve(
     val_success: np.ndarray,
     path: Path,
     title: str = "",
+    policy: str = "greedy",
 ) -> Path:
-    """Training success (rollouts, (S, U) against (U,) env steps) and validation success (greedy, (S, E) against
+    """Training success (rollouts, (S, U) against (U,) env steps) and validation success (`policy`, (S, E) against
     (E,)): thin lines per seed, a thick line for the mean, side by side. Written atomically as PNG."""
     import matplotlib
 
@@ -150,7 +151,14 @@ def plot_learning_curve(
     figure, axes = pyplot.subplots(1, 2, figsize=(10, 3.8), sharey=True)
     panels = (
         (axes[0], env_steps, train_success, "training success (rollouts)", "tab:blue", None),
-        (axes[1], eval_steps, val_success, "validation success (greedy; picks the best checkpoint)", "tab:green", "o"),
+        (
+            axes[1],
+            eval_steps,
+            val_success,
+            f"validation success ({policy}; picks the best checkpoint)",
+            "tab:green",
+            "o",
+        ),
     )
     for ax, steps, success, label, color, marker in panels:
         for seed_curve in success:
