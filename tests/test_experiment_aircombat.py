@@ -86,7 +86,7 @@ def test_training_follows_the_curriculum_and_evaluation_flies_the_armed_target(r
     _, _, built = reference
     assert [scenario.name for scenario in built["training"]] == ["curriculum-pursuit", "easy"]
     assert not built["training"][0].ownship_weapons.missiles_enabled
-    assert len(built["evaluation"]) == 2  # the validation pool, then the test pool
+    assert len(built["evaluation"]) == 3  # the validation pool, the test pool, the test pool again for the replays
     for scenario in built["evaluation"]:
         assert scenario.name == "easy" and scenario.max_steps == 24
         weapons = scenario.ownship_weapons
