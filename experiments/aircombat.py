@@ -44,7 +44,7 @@ from typing import NamedTuple
 import jax
 import numpy as np
 
-from experiments import checkpointing, config_layers, outputs, reporting
+from experiments import checkpointing, config_layers, outputs, reporting, seeds
 from experiments.aircombat_config import PRESETS, AirCombatConfig, check_run_dir, preset_config, resolve
 from experiments.progress import NonFiniteError, Progress, check_finite
 from sims.aircombat import scenarios
@@ -166,14 +166,6 @@ def initial_memory(config: AirCombatConfig, num_envs: int):
     return np.zeros((num_envs, config.train.history_len - 1, config.train.state_dim), np.float32)
 
 
-def seed_keys(config: AirCombatConfig, stream: int | None) -> np.ndarray:
-    """(S, 2) keys: PRNGKey(seed + i) for training (stream None), folded with `stream` for evaluations."""
-    keys = [jax.random.PRNGKey(config.seed + i) for i in range(config.seeds)]
-    if stream:
-        keys = [jax.random.fold_in(key, stream) for key in keys]
-    return np.stack([np.asarray(key) for key in keys])
-
-
 def evaluate_seeds(config: AirCombatConfig, session: HostSession, eval_env, params, episodes: int):
     """Per-seed summaries of one greedy episode per env of `eval_env` (S * episodes envs, seed s owning envs
     s * episodes ...), and the raw `evaluate_on_host` result."""
@@ -200,10 +192,7 @@ def run(config: AirCombatConfig) -> dict:
     """Train, validate, checkpoint, test, replay and write every output; returns the summary (also summary.json)."""
     began = time.perf_counter()
     config = resolve(config)
-    run_dir = Path(config.out_dir) / config.name
-    check_run_dir(config, run_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    reporting.write_json(dataclasses.asdict(config), run_dir / "config.json")
+    run_dir = outputs.open_run_dir(config, check_run_dir)
     chunk_steps, num_chunks = outputs.chunking(config)
     schedule = stages(config, num_chunks)
     plan = ", ".join(f"{scenario.name} from chunk {first}" for first, scenario in schedule)
@@ -230,7 +219,7 @@ def run(config: AirCombatConfig) -> dict:
         else:
             if config.resume:
                 print(f"no checkpoint in {checkpointer.directory}: starting a new run")
-            state = session.init(seed_keys(config, None))
+            state = session.init(seeds.seed_keys(config, None))
             progress = Progress.start(jax.device_get(state.params))
         with make_eval_env(VALIDATION_POOL, config.eval_episodes) as val_env:
             train_chunks(config, session, host_env, val_env, schedule, checkpointer, progress, state, began, resuming)

@@ -22,7 +22,6 @@ checkpoints/ (orbax, at every validation evaluation).
 
 from __future__ import annotations
 
-import dataclasses
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -33,7 +32,7 @@ import numpy as np
 
 import envs_jax.maze as maze
 from envs_jax.maze import render
-from experiments import checkpointing, config_layers, outputs, reporting, seeds
+from experiments import checkpointing, config_layers, outputs, seeds
 from experiments.maze_config import (
     PRESETS,
     ExperimentConfig,
@@ -87,17 +86,9 @@ def build_trainer(config: ExperimentConfig, make_train: Callable = ppo.make_trai
             return evaluation.make_evaluate(config.train, env, split_params[split], config.eval_episodes)
 
     evaluate = {split: mesh.map(make_evaluate(split), num_args=2) for split in ("val", "test")}
-    template = jax.eval_shape(jax.vmap(init), seed_keys(config, 0))
+    template = jax.eval_shape(jax.vmap(init), seeds.seed_keys(config, 0))
     walls = np.asarray(split_params["test"].walls)
     return Trainer(mesh, mesh.map(init), mesh.map(update_chunk), evaluate, template, walls)
-
-
-def seed_keys(config: ExperimentConfig, stream: int | None) -> np.ndarray:
-    """(S, 2) keys: PRNGKey(seed + i) for training (stream None or 0), folded with `stream` for evaluations."""
-    keys = [jax.random.PRNGKey(config.seed + i) for i in range(config.seeds)]
-    if stream:
-        keys = [jax.random.fold_in(key, stream) for key in keys]
-    return np.stack([np.asarray(key) for key in keys])
 
 
 def evaluate_seeds(trainer: Trainer, split: str, params, keys: np.ndarray) -> tuple[list[dict], dict]:
@@ -115,10 +106,7 @@ def run(config: ExperimentConfig, make_train: Callable = ppo.make_train) -> dict
     """
     began = time.perf_counter()
     config = resolve(config)
-    run_dir = Path(config.out_dir) / config.name
-    check_run_dir(config, run_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    reporting.write_json(dataclasses.asdict(config), run_dir / "config.json")
+    run_dir = outputs.open_run_dir(config, check_run_dir)
     chunk_steps, num_chunks = outputs.chunking(config)
     platform = jax.devices()[0].platform
     print(
@@ -129,7 +117,7 @@ def run(config: ExperimentConfig, make_train: Callable = ppo.make_train) -> dict
     trainer = build_trainer(config, make_train)
     mesh = trainer.mesh
     checkpointer = checkpointing.Checkpointer(run_dir / "checkpoints")
-    test_keys = seed_keys(config, 2)
+    test_keys = seeds.seed_keys(config, 2)
     if config.resume and checkpointer.latest_step() is not None:
         progress, host_state = Progress.restore(checkpointer, trainer.template)
         state = mesh.pad(host_state)
@@ -138,7 +126,7 @@ def run(config: ExperimentConfig, make_train: Callable = ppo.make_train) -> dict
     else:
         if config.resume:
             print(f"no checkpoint in {checkpointer.directory}: starting a new run")
-        state = trainer.init(mesh.pad(seed_keys(config, None)))
+        state = trainer.init(mesh.pad(seeds.seed_keys(config, None)))
         progress = Progress.start(mesh.unpad(state).params)
 
     try:
@@ -157,7 +145,7 @@ def train_chunks(
     every eval_every chunks and at the end. Updates `progress` in place; state has the padded seed axis."""
     mesh, train, run_dir = trainer.mesh, config.train, Path(config.out_dir) / config.name
     chunk_steps, num_chunks = outputs.chunking(config)
-    val_keys = seed_keys(config, 1)
+    val_keys = seeds.seed_keys(config, 1)
     session_chunks = 0
     while progress.chunk < num_chunks:
         chunk_began = time.perf_counter()

@@ -7,6 +7,7 @@ and checkpoints.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from pathlib import Path
@@ -15,6 +16,16 @@ import numpy as np
 
 from experiments import reporting
 from experiments.progress import Progress
+
+
+def open_run_dir(config, check_run_dir) -> Path:
+    """`<out_dir>/<name>/` of a resolved config, guarded by `check_run_dir(config, run_dir)` (an existing run needs
+    --resume and the same config), created, with the config written to config.json."""
+    run_dir = Path(config.out_dir) / config.name
+    check_run_dir(config, run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    reporting.write_json(dataclasses.asdict(config), run_dir / "config.json")
+    return run_dir
 
 
 def chunking(config) -> tuple[int, int]:

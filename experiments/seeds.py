@@ -51,3 +51,12 @@ class SeedMesh:
     def unpad(self, tree):
         """(padded_seeds, ...) device arrays -> (num_seeds, ...) numpy arrays on the host."""
         return jax.tree.map(lambda x: np.asarray(x)[: self.num_seeds], jax.device_get(tree))
+
+
+def seed_keys(config, stream: int | None) -> np.ndarray:
+    """(S, 2) keys of an experiment config: PRNGKey(seed + i) for training (stream None or 0), folded with `stream`
+    for evaluations."""
+    keys = [jax.random.PRNGKey(config.seed + i) for i in range(config.seeds)]
+    if stream:
+        keys = [jax.random.fold_in(key, stream) for key in keys]
+    return np.stack([np.asarray(key) for key in keys])

@@ -12,6 +12,7 @@ import pytest
 pytest.importorskip("jsbsim")
 
 from experiments import aircombat as experiment  # noqa: E402
+from experiments import seeds  # noqa: E402
 from experiments.aircombat_config import preset_config  # noqa: E402
 from experiments.config_layers import ConfigError  # noqa: E402
 from sims.aircombat import scenarios  # noqa: E402
@@ -225,7 +226,7 @@ def test_tart_learns_to_win_faster_than_the_untrained_policy_on_a_short_easy(tmp
                                         experiment.target_scenario(resolved))  # fmt: skip
     try:
         session = experiment.make_session(resolved, host_env)
-        initial = session.init(experiment.seed_keys(resolved, None))
+        initial = session.init(seeds.seed_keys(resolved, None))
     finally:
         host_env.close()
     with experiment.make_evaluation_env(experiment.target_scenario(resolved), LEARNING_SEEDS * LEARNING_EPISODES,
