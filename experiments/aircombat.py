@@ -160,10 +160,11 @@ def make_session(config: AirCombatConfig, host_env) -> HostSession:
 
 
 def initial_memory(config: AirCombatConfig, num_envs: int):
-    """The evaluation policy's initial carry for `num_envs` envs (TART: the last K - 1 z's; baselines: none)."""
+    """The evaluation policy's initial carry for `num_envs` envs (TART: the last K - 1 z's and the GRU state;
+    baselines: none)."""
     if config.algo in baselines.OFF_POLICY_ALGORITHMS:
         return np.zeros((num_envs, 0), np.float32)
-    return np.zeros((num_envs, config.train.history_len - 1, config.train.state_dim), np.float32)
+    return jax.device_get(evaluation.tart_memory(config.train, num_envs))
 
 
 def evaluate_seeds(config: AirCombatConfig, session: HostSession, eval_env, params, episodes: int):

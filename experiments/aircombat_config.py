@@ -69,6 +69,7 @@ PRESETS: dict[str, dict] = {
             "num_minibatches": 4,
             "nce_envs": 8,
             "entropy_coef_continuous": 0.001,
+            "torso": "gru",  # Bae et al.'s GRU-MLP policy and critic (LAG: GRU 128, chunks of 8 steps)
         },  # fmt: skip
         "offpolicy": {"replay_size": 1_000_000, "learning_starts": 96_000},
     },

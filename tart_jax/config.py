@@ -17,6 +17,7 @@ from __future__ import annotations
 import dataclasses
 
 ALGORITHMS = ("tart", "tart-no-nce", "tart-no-vq", "hppo")
+TORSOS = ("mlp", "gru")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -42,6 +43,11 @@ class TrainConfig:
     num_blocks: int = 0  # residual blocks of phi (XLA:CPU runs 16-channel block gradients ~10x slower in scans)
     state_dim: int = 128  # z = phi(s)
     hidden: int = 128  # width of actor, critic and projector MLPs
+    torso: str = "mlp"  # between phi and the actor / critic heads: "mlp" (none: the heads read z) or "gru"
+    # (Bae et al. 2023's GRU-MLP policy, as LAG's: one GRU(gru_hidden) whose state the rollout carries)
+    gru_hidden: int = 128  # the GRU's width (LAG: 128)
+    gru_chunk_len: int = 8  # the loss reruns the GRU over chunks of this many steps from the stored states
+    # (LAG's data_chunk_length 8: truncated backpropagation through time)
     # --- TART's representation (Sec. III-A..C)
     use_representation: bool = True  # False: H-PPO, no encoders psi/H/P/codebook and no conditioning of pi_c, V_c
     use_nce: bool = True  # L_NCE of Eq. (6) in the loss (False: TART w/o L_NCE)
@@ -76,6 +82,11 @@ class TrainConfig:
         return self.num_envs // self.num_minibatches
 
     @property
+    def torso_width(self) -> int:
+        """Width of the recurrent state the rollout carries per env (0 without a GRU)."""
+        return self.gru_hidden if self.torso == "gru" else 0
+
+    @property
     def conditions_on_code(self) -> bool:
         """pi_c and V_c see (a_d, q): TART and its ablations."""
         return self.use_representation
@@ -84,7 +95,8 @@ class TrainConfig:
         """Raise ValueError naming the field of a bad value; returns self."""
         positive = (
             "num_envs", "rollout_steps", "updates_per_chunk", "num_epochs", "num_minibatches", "channels",
-            "state_dim", "hidden", "history_len", "action_embed_dim", "code_dim", "num_codes", "nce_envs",
+            "state_dim", "hidden", "gru_hidden", "gru_chunk_len", "history_len", "action_embed_dim", "code_dim",
+            "num_codes", "nce_envs",
         )  # fmt: skip
         for name in positive:
             if getattr(self, name) < 1:
@@ -104,6 +116,13 @@ class TrainConfig:
             raise ValueError(f"gae_lambda must satisfy 0 <= gae_lambda <= 1, got {self.gae_lambda}")
         if not self.use_representation and (self.use_nce or self.use_vq):
             raise ValueError("use_nce and use_vq need use_representation=True (H-PPO has no representation)")
+        if self.torso not in TORSOS:
+            raise ValueError(f"torso must be one of {list(TORSOS)}, got {self.torso!r}")
+        if self.torso == "gru" and self.rollout_steps % self.gru_chunk_len:
+            raise ValueError(
+                f"rollout_steps = {self.rollout_steps} is not divisible by gru_chunk_len = {self.gru_chunk_len} "
+                "(the loss reruns the GRU over whole chunks of the rollout)"
+            )
         if self.history_len > self.rollout_steps:
             raise ValueError(f"history_len = {self.history_len} must be <= rollout_steps = {self.rollout_steps}")
         if self.envs_per_minibatch % min(self.nce_envs, self.envs_per_minibatch):

@@ -30,15 +30,22 @@ def make_evaluate(config: TrainConfig, env, env_params, num_envs: int, determini
 
 def tart_policy(config: TrainConfig, env, num_envs: int, deterministic: bool = True):
     """(policy, its initial carry) of the trainer's agent on `env`, in the form `make_policy_evaluate` and
-    `evaluate_on_host` take: the carry is the last K - 1 z's of every env."""
+    `evaluate_on_host` take: the carry is (the last K - 1 z's, the GRU state) of every env."""
     agent = ppo.make_agent(config, env)
 
-    def policy(params, obs, z_past, episode_start, key):
-        decision = tart.act(agent, params, obs, z_past, episode_start, key, deterministic)
+    def policy(params, obs, memory, episode_start, key):
+        z_past, torso_state = memory
+        decision = tart.act(agent, params, obs, z_past, episode_start, key, deterministic, torso_state)
         code = decision["code_index"] if config.use_vq else None
-        return decision["option"], decision["continuous"], code, decision["z_window"][:, 1:]
+        return decision["option"], decision["continuous"], code, (decision["z_window"][:, 1:], decision["torso_state"])
 
-    return policy, jnp.zeros((num_envs, config.history_len - 1, config.state_dim))
+    return policy, tart_memory(config, num_envs)
+
+
+def tart_memory(config: TrainConfig, num_envs: int):
+    """`tart_policy`'s initial carry: zeros (num_envs, K - 1, Z) and the GRU state (num_envs, torso_width)."""
+    z_past = jnp.zeros((num_envs, config.history_len - 1, config.state_dim))
+    return z_past, tart.initial_torso_state(config, num_envs)
 
 
 def make_policy_evaluate(policy, policy_carry, env, env_params, num_envs: int, num_codes: int = 0):
@@ -195,8 +202,8 @@ def seed_batched_policy(policy, num_seeds: int):
         return None if x is None else jnp.reshape(x, (jnp.shape(x)[0] * jnp.shape(x)[1], *jnp.shape(x)[2:]))
 
     def batched(params, obs, memory, episode_start, key):
-        outputs = jax.vmap(policy)(params, jax.tree.map(split, obs), split(memory), split(episode_start),
-                                   jax.random.split(key, num_seeds))  # fmt: skip
-        return tuple(merge(x) for x in outputs)
+        outputs = jax.vmap(policy)(params, jax.tree.map(split, obs), jax.tree.map(split, memory),
+                                   split(episode_start), jax.random.split(key, num_seeds))  # fmt: skip
+        return tuple(None if x is None else jax.tree.map(merge, x) for x in outputs)
 
     return batched

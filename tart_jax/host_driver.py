@@ -206,6 +206,7 @@ def fresh_carry(config: TrainConfig, carry: ppo.RolloutCarry, obs: dict) -> ppo.
         obs=obs,
         z_past=jnp.zeros_like(carry.z_past),
         episode_start=jnp.ones_like(carry.episode_start),
+        torso_state=jnp.zeros_like(carry.torso_state),
         obs_history=jax.tree.map(lambda x: jnp.repeat(x[None], k - 1, axis=0), obs),
         done_history=jnp.ones_like(carry.done_history),
     )

@@ -152,6 +152,23 @@ class Codebook(nn.Module):
         return self.param("codes", init, (self.num_codes, self.code_dim))
 
 
+class RecurrentTorso(nn.Module):
+    """A GRU between phi and the heads (Bae et al. 2023's GRU-MLP policy and critic; LAG: GRU(128) after the MLP).
+
+    One step: the state (..., H) is zeroed where `episode_start` (...) and updated with z (..., Z); the new state
+    is both the output the heads read and the state carried to the next step. Actor and critic share it (LAG
+    gives each its own GRU; one torso keeps TART's shared-backbone layout, our choice).
+    """
+
+    hidden: int = 128
+
+    @nn.compact
+    def __call__(self, state: jax.Array, z: jax.Array, episode_start: jax.Array) -> jax.Array:
+        state = jnp.where(episode_start[..., None], jnp.zeros_like(state), state)
+        new_state, _ = nn.GRUCell(self.hidden)(state, z)
+        return new_state
+
+
 class HybridActor(nn.Module):
     """pi_d(a_d | s) logits from z, and pi_c(a_c | s, a_d, q) Gaussian parameters from [z, u_d, q] (Eq. 8).
 

@@ -52,6 +52,8 @@ class Transition:
     done: jax.Array
     success: jax.Array  # episode metric, valid where done
     episode_return: jax.Array
+    torso_state: jax.Array  # float32[torso_width]: the GRU state before this step (width 0 without a GRU)
+    episode_start: jax.Array  # bool: obs starts an episode (the GRU restarts; the loss reruns it from here)
 
 
 @struct.dataclass
@@ -74,6 +76,7 @@ class RolloutCarry:
     obs: dict  # (B, ...)
     z_past: jax.Array  # (B, K - 1, Z)
     episode_start: jax.Array  # (B,) bool
+    torso_state: jax.Array  # (B, torso_width) the GRU state after the last step (width 0 without a GRU)
     obs_history: dict  # (K - 1, B, ...)
     done_history: jax.Array  # (K - 1, B) bool
     key: jax.Array
@@ -89,6 +92,7 @@ class RunnerState:
     obs: dict  # (B, ...) the current observation
     z_past: jax.Array  # (B, K - 1, Z) rollout-time z of the episode's previous K - 1 steps
     episode_start: jax.Array  # (B,) bool: obs starts an episode
+    torso_state: jax.Array  # (B, torso_width) the GRU state after the last step
     obs_history: dict  # (K - 1, B, ...) the last K - 1 observations of the previous rollout
     done_history: jax.Array  # (K - 1, B) bool their episode ends (True before the first rollout)
     key: jax.Array
@@ -100,13 +104,16 @@ class RunnerState:
 
     @property
     def carry(self) -> RolloutCarry:
-        return RolloutCarry(self.obs, self.z_past, self.episode_start, self.obs_history, self.done_history, self.key)
+        return RolloutCarry(
+            self.obs, self.z_past, self.episode_start, self.torso_state, self.obs_history, self.done_history, self.key
+        )
 
     @classmethod
     def of(cls, learner: Learner, carry: RolloutCarry, env_state) -> RunnerState:
         return cls(
             params=learner.params, opt_state=learner.opt_state, env_state=env_state, obs=carry.obs,
-            z_past=carry.z_past, episode_start=carry.episode_start, obs_history=carry.obs_history,
+            z_past=carry.z_past, episode_start=carry.episode_start, torso_state=carry.torso_state,
+            obs_history=carry.obs_history,
             done_history=carry.done_history, key=carry.key, update=learner.update,
         )  # fmt: skip
 
@@ -139,6 +146,7 @@ def make_loss_fn(config: TrainConfig, agent: tart.Agent, terms: tuple[str, ...] 
     def rl_loss(params, z: jax.Array, batch: dict):
         """L_RL: the two clipped PPO terms, the two value losses and the entropy bonuses (Sec. III-D)."""
         transition: Transition = batch["transition"]
+        z = tart.torso_sequence(agent, params, z, transition.torso_state, transition.episode_start)
         logits = agent.apply(params, z, method=tart.Agent.discrete_logits)
         discrete = distributions.masked_categorical(logits, observations.action_mask(agent.spec, transition.obs))
         continuous = tart.continuous_policy(agent, params, z, transition.option, transition.code)
@@ -234,6 +242,7 @@ def make_parts(config: TrainConfig, env, env_params) -> TrainerParts:
             obs=obs,
             z_past=jnp.zeros((config.num_envs, k - 1, config.state_dim)),
             episode_start=jnp.ones((config.num_envs,), bool),
+            torso_state=tart.initial_torso_state(config, config.num_envs),
             obs_history=jax.tree.map(lambda x: jnp.repeat(x[None], k - 1, axis=0), obs),
             done_history=jnp.ones((k - 1, config.num_envs), bool),
             key=key,
@@ -249,22 +258,26 @@ def make_parts(config: TrainConfig, env, env_params) -> TrainerParts:
         """One decision of every env (`tart.act`): the carry with its key advanced, the decision (its
         "continuous" is the env's a_c, in the spec's box) and the key of the env step."""
         key, act_key, step_key = jax.random.split(carry.key, 3)
-        decision = tart.act(agent, params, carry.obs, carry.z_past, carry.episode_start, act_key)
+        decision = tart.act(
+            agent, params, carry.obs, carry.z_past, carry.episode_start, act_key, torso_state=carry.torso_state
+        )
         return carry.replace(key=key), decision, step_key
 
     def record(params, carry: RolloutCarry, decision: dict, obs, reward, terminated, truncated, info: dict):
         """The step's Transition and the context update: obs, the K - 1 z's and the episode starts move on.
         info["final_obs"] is the finished episode's last observation (auto-reset contract of envs_jax.core)."""
         # bootstrap from the finished episode's last observation (only termination zeroes it, in gae)
-        next_value_d, next_value_c = tart.bootstrap_values(agent, params, info["final_obs"])
+        next_value_d, next_value_c = tart.bootstrap_values(agent, params, info["final_obs"], decision["torso_state"])
         done = terminated | truncated
         transition = Transition(
             carry.obs, decision["option"], decision["pre_tanh"], decision["code"], decision["code_index"],
             decision["log_prob_d"], decision["log_prob_c"], decision["value_d"], decision["value_c"],
             next_value_d, next_value_c, reward, terminated, done, episode_metric(info, "success"),
-            episode_metric(info, "episode_return"),
+            episode_metric(info, "episode_return"), carry.torso_state, carry.episode_start,
         )  # fmt: skip
-        carry = carry.replace(obs=obs, z_past=decision["z_window"][:, 1:], episode_start=done)
+        carry = carry.replace(
+            obs=obs, z_past=decision["z_window"][:, 1:], episode_start=done, torso_state=decision["torso_state"]
+        )
         return carry, transition
 
     def env_step(runner: RunnerState, _):

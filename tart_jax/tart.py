@@ -9,6 +9,9 @@ Conditioning choices (the paper is silent):
   and the PPO ratio of pi_c is computed against exactly the code the action was sampled with.
 - Without VQ (TART w/o L_VQ) the condition is the unquantized sg[h_t].
 - phi is shared: L_RL and L_NCE (through H's state history) both shape it.
+- `config.torso = "gru"` puts a GRU between z and the actor / critic heads (Bae et al.'s GRU-MLP policy): the
+  heads read x_t = GRU(z_t, x_{t-1}) (`Agent.features`), while H's context still reads phi's z_{t-K+1:t}, so
+  L_NCE and L_VQ are unchanged; with "mlp" (the default) x_t = z_t and the carried state has width 0.
 - The context at an episode's first K - 1 steps repeats the episode's first state (segments.history_windows'
   padding), at inference and in the loss alike.
 """
@@ -43,6 +46,8 @@ class Agent(nn.Module):
         self.phi = networks.StateEncoder(c.channels, c.num_blocks, state_dim=c.state_dim)
         self.actor = networks.HybridActor(self.num_actions, self.continuous_dim, c.hidden, c.conditions_on_code)
         self.critic = networks.Critic(c.hidden, c.conditions_on_code)
+        if c.torso == "gru":
+            self.torso = networks.RecurrentTorso(c.gru_hidden)
         if c.use_representation:
             self.psi_d = networks.DiscreteActionEncoder(self.num_actions, c.action_embed_dim)
             self.psi_c = networks.ContinuousActionEncoder(c.action_embed_dim, c.hidden)
@@ -57,6 +62,14 @@ class Agent(nn.Module):
     def encode(self, obs: dict) -> jax.Array:
         """z = phi(s): obs with leading axes (...) -> (..., state_dim)."""
         return self.phi(*observations.encoder_inputs(self.spec, obs))
+
+    def features(self, z: jax.Array, torso_state: jax.Array, episode_start: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """(x, next torso state): what the heads read at one step. z (..., Z), torso_state (..., torso_width),
+        episode_start (...) bool (the state restarts there). Without a GRU x = z and the state passes through."""
+        if self.config.torso != "gru":
+            return z, torso_state
+        state = self.torso(torso_state, z, episode_start)
+        return state, state
 
     def discrete_logits(self, z: jax.Array) -> jax.Array:
         """pi_d's logits (..., num_actions) (mask them with the env's action mask)."""
@@ -100,9 +113,10 @@ class Agent(nn.Module):
     def __call__(self, obs: dict) -> jax.Array:
         """Touches every parameter once (for `init`); obs with leading axis (B,)."""
         z = self.encode(obs)
+        x, _ = self.features(z, jnp.zeros((*z.shape[:-1], self.config.torso_width)), jnp.ones(z.shape[:-1], bool))
         option = jnp.zeros(z.shape[:-1], jnp.int32)
         code = jnp.zeros((*z.shape[:-1], self.config.code_dim), z.dtype)
-        outputs = [self.discrete_logits(z), *self.continuous_params(z, option, code), *self.values(z, option, code)]
+        outputs = [self.discrete_logits(x), *self.continuous_params(x, option, code), *self.values(x, option, code)]
         if self.config.use_representation:
             k = self.config.history_len
             outputs += [self.context(jnp.repeat(z[..., None, :], k, axis=-2), option)]
@@ -136,7 +150,7 @@ def select_code(agent: Agent, params, z_window: jax.Array, option: jax.Array) ->
 
 def act(
     agent: Agent, params, obs: dict, z_past: jax.Array, episode_start: jax.Array, key: jax.Array,
-    deterministic: bool = False,
+    deterministic: bool = False, torso_state: jax.Array | None = None,
 ) -> dict:  # fmt: skip
     """One decision of every env, in the paper's inference order: a_d ~ pi_d(s), then q from h_t, then a_c.
 
@@ -145,30 +159,66 @@ def act(
         z_past: (B, K - 1, Z) the z's of the episode's previous K - 1 steps (ignored where episode_start).
         episode_start: (B,) bool, obs is an episode's first: the history repeats its z (as in the loss).
         deterministic: argmax a_d and the squashed mean a_c (evaluation) instead of sampling.
+        torso_state: (B, torso_width) the GRU state after the previous step (restarted where episode_start);
+            None: zeros (its width is 0 without a GRU).
 
     Returns:
         dict with "z_window" (B, K, Z) (the current z last), "option" (B,) int32, "pre_tanh" (B, D) (the env's
         a_c is `continuous_policy(...).squash(pre_tanh)`, "continuous" (B, D) holds it),
-        "code" (B, code_dim), "code_index" (B,), "log_prob_d", "log_prob_c", "value_d", "value_c" (B,).
+        "code" (B, code_dim), "code_index" (B,), "log_prob_d", "log_prob_c", "value_d", "value_c" (B,),
+        "torso_state" (B, torso_width) the state after this step (the next step's input).
     """
     z = agent.apply(params, obs, method=Agent.encode)
     z_past = jnp.where(episode_start[:, None, None], z[:, None], z_past)
     z_window = jnp.concatenate([z_past, z[:, None]], axis=1)
-    logits = agent.apply(params, z, method=Agent.discrete_logits)
+    if torso_state is None:
+        torso_state = initial_torso_state(agent.config, z.shape[0])
+    x, torso_state = agent.apply(params, z, torso_state, episode_start, method=Agent.features)
+    logits = agent.apply(params, x, method=Agent.discrete_logits)
     discrete = distributions.masked_categorical(logits, observations.action_mask(agent.spec, obs))
     key_d, key_c = jax.random.split(key)
     option = jnp.argmax(discrete.logits, -1) if deterministic else discrete.sample(seed=key_d)
     option = option.astype(jnp.int32)
     code, code_index = select_code(agent, params, z_window, option)
-    continuous = continuous_policy(agent, params, z, option, code)
+    continuous = continuous_policy(agent, params, x, option, code)
     pre_tanh = continuous.mean if deterministic else continuous.sample_pre_tanh(key_c)
-    value_d, value_c = agent.apply(params, z, option, code, method=Agent.values)
+    value_d, value_c = agent.apply(params, x, option, code, method=Agent.values)
     return {
         "z_window": z_window, "option": option, "pre_tanh": pre_tanh, "continuous": continuous.squash(pre_tanh),
         "code": code,
         "code_index": code_index, "log_prob_d": discrete.log_prob(option),
         "log_prob_c": continuous.log_prob_pre_tanh(pre_tanh), "value_d": value_d, "value_c": value_c,
+        "torso_state": torso_state,
     }  # fmt: skip
+
+
+def initial_torso_state(config: TrainConfig, num_envs: int) -> jax.Array:
+    """The GRU state of `num_envs` envs before any step, (num_envs, torso_width) zeros (width 0 without a GRU)."""
+    return jnp.zeros((num_envs, config.torso_width), jnp.float32)
+
+
+def torso_sequence(agent: Agent, params, z: jax.Array, stored_state: jax.Array, episode_start: jax.Array):
+    """The heads' inputs x (T, B, .) of a rollout, rerun from z (T, B, Z) in the loss (gradients reach the GRU).
+
+    stored_state (T, B, torso_width) is the rollout-time state before each step and episode_start (T, B) its
+    restarts. The GRU reruns over chunks of `gru_chunk_len` steps, each from its stored (stop-gradient) first
+    state: truncated backpropagation through time, as LAG's recurrent PPO (data_chunk_length). Without a GRU,
+    x = z.
+    """
+    config = agent.config
+    if config.torso != "gru":
+        return z
+    steps, length = z.shape[0], config.gru_chunk_len
+    chunked = lambda a: jnp.swapaxes(a.reshape((steps // length, length, *a.shape[1:])), 0, 1)  # noqa: E731
+    first = jax.lax.stop_gradient(stored_state[::length])  # (T / L, B, H)
+
+    def step(state, inputs):
+        z_t, start_t = inputs
+        x, state = agent.apply(params, z_t, state, start_t, method=Agent.features)
+        return state, x
+
+    _, x = jax.lax.scan(step, first, (chunked(z), chunked(episode_start)))  # (L, T / L, B, H)
+    return jnp.swapaxes(x, 0, 1).reshape((steps, *x.shape[2:]))
 
 
 def continuous_policy(agent: Agent, params, z: jax.Array, option: jax.Array, code: jax.Array):
@@ -178,15 +228,19 @@ def continuous_policy(agent: Agent, params, z: jax.Array, option: jax.Array, cod
     return distributions.tanh_normal(mean, log_std, bounds=bounds)
 
 
-def bootstrap_values(agent: Agent, params, obs: dict) -> tuple[jax.Array, jax.Array]:
+def bootstrap_values(agent: Agent, params, obs: dict, torso_state: jax.Array | None = None):
     """Values at a state s' the rollout cannot continue from (an episode's last observation, the rollout end).
 
     Returns (V_d(s'), V_c-bootstrap(s')), each (B,). V_c(s', a', q') needs the next option and code, which are
     never drawn there; since E_{a' ~ pi_d}[V_c(s', a', q')] and V_d(s') estimate the same return, V_d(s')
     stands in for it (H-PPO's V_c(s') needs neither and is used as is). Inside a rollout the GAE of V_c
-    bootstraps from the V_c of the step actually taken next (`ppo.continuous_next_values`).
+    bootstraps from the V_c of the step actually taken next (`ppo.continuous_next_values`). torso_state
+    (B, torso_width) is the GRU state after the step that led to s' (None: zeros).
     """
     z = agent.apply(params, obs, method=Agent.encode)
+    if torso_state is None:
+        torso_state = initial_torso_state(agent.config, z.shape[0])
+    z, _ = agent.apply(params, z, torso_state, jnp.zeros(z.shape[:-1], bool), method=Agent.features)
     no_option = jnp.zeros(z.shape[:-1], jnp.int32)
     no_code = jnp.zeros((*z.shape[:-1], agent.config.code_dim if agent.config.conditions_on_code else 0))
     value_d, value_c = agent.apply(params, z, no_option, no_code, method=Agent.values)

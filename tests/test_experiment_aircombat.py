@@ -138,6 +138,15 @@ def test_every_algo_trains_and_is_tested(algo, tmp_path):
     assert (tmp_path / f"aircombat-easy-{algo}" / "replays" / "replays.json").exists()
 
 
+@pytest.mark.timeout(600)
+def test_the_air_combat_paper_preset_uses_the_gru_and_tiny_runs_with_it(tmp_path):
+    assert experiment.resolve(preset_config("paper")).train.torso == "gru"
+    summary = experiment.main(["--preset", "tiny", "--seeds", "1", "--total-steps", "32", "--train.torso", "gru",
+                               "--replays-per-seed", "0", "--out-dir", str(tmp_path)])  # fmt: skip
+    assert summary["chunks"] == 2 and all(np.isfinite(stat["mean"]) for stat in summary["test"].values())
+    assert (tmp_path / "aircombat-easy-tart" / "checkpoints").is_dir()
+
+
 @pytest.mark.timeout(60)
 @pytest.mark.parametrize(
     ("args", "message"),

@@ -7,7 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from train_helpers import LEARNING_PASSES, LEARNING_SEEDS, passing, train, train_seeds
+from train_helpers import LEARNING_PASSES, LEARNING_SEEDS, passing, rollout_batch, train, train_seeds
 
 import envs_jax.maze as maze
 from envs_jax import probes
@@ -25,21 +25,6 @@ def easy_rollouts():
     env, params = maze.make("easy")
     config = config_for("tart", **SMALL)
     return (config, *rollout_batch(config, env, params, rollouts=3))
-
-
-def rollout_batch(config, env, env_params, seed=0, rollouts=2):
-    """`rollouts` rollouts with fixed initial params (no update in between); returns parts, runner, data
-    (the runner before the last rollout and that rollout's data)."""
-    parts = ppo.make_parts(config, env, env_params)
-    runner = jax.jit(parts.init)(jax.random.PRNGKey(seed))
-    collect = jax.jit(lambda r: jax.lax.scan(parts.env_step, r, None, length=config.rollout_steps))
-    finish = jax.jit(lambda r, t: parts.finish_update(r, t, r.params, r.opt_state, r.key))
-    for _ in range(rollouts):
-        before = runner
-        runner, trajectory = collect(runner)
-        data = jax.jit(parts.prepare_data)(runner, trajectory)
-        runner = finish(runner, trajectory)
-    return parts, before, data
 
 
 @pytest.mark.parametrize("algo", ["tart", "hppo"])

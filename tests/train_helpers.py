@@ -62,3 +62,18 @@ def passing(values, threshold):
     message = f"per seed: {np.round(values, 3).tolist()} (threshold {threshold})"
     print(message)
     return int(np.sum(values >= threshold)), message
+
+
+def rollout_batch(config, env, env_params, seed=0, rollouts=2):
+    """`rollouts` rollouts with fixed initial params (no update in between); returns parts, runner, data
+    (the runner before the last rollout and that rollout's data)."""
+    parts = ppo.make_parts(config, env, env_params)
+    runner = jax.jit(parts.init)(jax.random.PRNGKey(seed))
+    collect = jax.jit(lambda r: jax.lax.scan(parts.env_step, r, None, length=config.rollout_steps))
+    finish = jax.jit(lambda r, t: parts.finish_update(r, t, r.params, r.opt_state, r.key))
+    for _ in range(rollouts):
+        before = runner
+        runner, trajectory = collect(runner)
+        data = jax.jit(parts.prepare_data)(runner, trajectory)
+        runner = finish(runner, trajectory)
+    return parts, before, data
