@@ -100,7 +100,7 @@ def test_bad_torso_settings_are_named(overrides, message):
 def test_tart_with_the_gru_solves_the_two_step_probe():
     """As tests/test_tart.py's two-step probe (step 2 must take the heading of step 1's option; ignoring it caps the
     return at 1/3), with the GRU between phi and the heads (chunks of 8 steps over 16-step rollouts). Mean return
-    of the last 5 updates, seeds 0-5, 2-core AMD EPYC: see the assertion message (pytest -rP)."""
+    of the last 5 updates, seeds 0-5, one per host device, 2-core AMD EPYC: 0.922 0.832 0.979 0.902 0.880 0.983."""
     env, params = probes.make_two_step_probe()
     config = config_for("tart", num_envs=64, rollout_steps=16, updates_per_chunk=10, learning_rate=1e-3,
                         history_len=2, torso="gru", gru_chunk_len=8)  # fmt: skip
