@@ -76,10 +76,12 @@ class RolloutCarry:
     obs: dict  # (B, ...)
     z_past: jax.Array  # (B, K - 1, Z)
     episode_start: jax.Array  # (B,) bool
-    torso_state: jax.Array  # (B, torso_width) the GRU state after the last step (width 0 without a GRU)
     obs_history: dict  # (K - 1, B, ...)
     done_history: jax.Array  # (K - 1, B) bool
     key: jax.Array
+    # (B, torso_width) the GRU state after the last step (width 0 without a GRU). Last, so that a checkpoint's
+    # leaf positions (experiments.checkpointing) are those of runs made before the GRU existed
+    torso_state: jax.Array
 
 
 @struct.dataclass
@@ -92,11 +94,11 @@ class RunnerState:
     obs: dict  # (B, ...) the current observation
     z_past: jax.Array  # (B, K - 1, Z) rollout-time z of the episode's previous K - 1 steps
     episode_start: jax.Array  # (B,) bool: obs starts an episode
-    torso_state: jax.Array  # (B, torso_width) the GRU state after the last step
     obs_history: dict  # (K - 1, B, ...) the last K - 1 observations of the previous rollout
     done_history: jax.Array  # (K - 1, B) bool their episode ends (True before the first rollout)
     key: jax.Array
     update: jax.Array  # int32: updates done (warm-up included)
+    torso_state: jax.Array  # (B, torso_width) the GRU state after the last step (last: see RolloutCarry)
 
     @property
     def learner(self) -> Learner:
@@ -105,7 +107,7 @@ class RunnerState:
     @property
     def carry(self) -> RolloutCarry:
         return RolloutCarry(
-            self.obs, self.z_past, self.episode_start, self.torso_state, self.obs_history, self.done_history, self.key
+            self.obs, self.z_past, self.episode_start, self.obs_history, self.done_history, self.key, self.torso_state
         )
 
     @classmethod
@@ -375,6 +377,11 @@ def make_parts(config: TrainConfig, env, env_params) -> TrainerParts:
             "success_rate": (trajectory.success * ended).sum() / episodes,
             "episode_return": (trajectory.episode_return * ended).sum() / episodes,
             "option_rate": jnp.mean(trajectory.option != 0),
+            # where an option other than NoOp could be chosen: tells "pi_d stopped choosing options" apart from
+            # "the policy stopped reaching states where options are allowed" (the air combat masks them)
+            "option_allowed_rate": jnp.mean(
+                jnp.any(observations.action_mask(agent.spec, trajectory.obs)[..., 1:], axis=-1)
+            ),
         }
         if config.use_vq:
             usage = losses.code_usage(jnp.ravel(trajectory.code_index), config.num_codes)
