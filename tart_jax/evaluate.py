@@ -35,7 +35,7 @@ def tart_policy(config: TrainConfig, env, num_envs: int, deterministic: bool = T
 
     def policy(params, obs, memory, episode_start, key):
         z_past, torso_state = memory
-        decision = tart.act(agent, params, obs, z_past, episode_start, key, deterministic, torso_state)
+        decision = tart.act(agent, params, obs, z_past, torso_state, episode_start, key, deterministic)
         code = decision["code_index"] if config.use_vq else None
         return decision["option"], decision["continuous"], code, (decision["z_window"][:, 1:], decision["torso_state"])
 

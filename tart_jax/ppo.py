@@ -260,9 +260,7 @@ def make_parts(config: TrainConfig, env, env_params) -> TrainerParts:
         """One decision of every env (`tart.act`): the carry with its key advanced, the decision (its
         "continuous" is the env's a_c, in the spec's box) and the key of the env step."""
         key, act_key, step_key = jax.random.split(carry.key, 3)
-        decision = tart.act(
-            agent, params, carry.obs, carry.z_past, carry.episode_start, act_key, torso_state=carry.torso_state
-        )
+        decision = tart.act(agent, params, carry.obs, carry.z_past, carry.torso_state, carry.episode_start, act_key)
         return carry.replace(key=key), decision, step_key
 
     def record(params, carry: RolloutCarry, decision: dict, obs, reward, terminated, truncated, info: dict):

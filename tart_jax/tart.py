@@ -149,18 +149,18 @@ def select_code(agent: Agent, params, z_window: jax.Array, option: jax.Array) ->
 
 
 def act(
-    agent: Agent, params, obs: dict, z_past: jax.Array, episode_start: jax.Array, key: jax.Array,
-    deterministic: bool = False, torso_state: jax.Array | None = None,
+    agent: Agent, params, obs: dict, z_past: jax.Array, torso_state: jax.Array, episode_start: jax.Array,
+    key: jax.Array, deterministic: bool = False,
 ) -> dict:  # fmt: skip
     """One decision of every env, in the paper's inference order: a_d ~ pi_d(s), then q from h_t, then a_c.
 
     Args:
         obs: observation dict with leading axis (B,).
         z_past: (B, K - 1, Z) the z's of the episode's previous K - 1 steps (ignored where episode_start).
+        torso_state: (B, torso_width) the GRU state after the previous step (restarted where episode_start;
+            `initial_torso_state` before the first; width 0 without a GRU).
         episode_start: (B,) bool, obs is an episode's first: the history repeats its z (as in the loss).
         deterministic: argmax a_d and the squashed mean a_c (evaluation) instead of sampling.
-        torso_state: (B, torso_width) the GRU state after the previous step (restarted where episode_start);
-            None: zeros (its width is 0 without a GRU).
 
     Returns:
         dict with "z_window" (B, K, Z) (the current z last), "option" (B,) int32, "pre_tanh" (B, D) (the env's
@@ -171,8 +171,6 @@ def act(
     z = agent.apply(params, obs, method=Agent.encode)
     z_past = jnp.where(episode_start[:, None, None], z[:, None], z_past)
     z_window = jnp.concatenate([z_past, z[:, None]], axis=1)
-    if torso_state is None:
-        torso_state = initial_torso_state(agent.config, z.shape[0])
     x, torso_state = agent.apply(params, z, torso_state, episode_start, method=Agent.features)
     logits = agent.apply(params, x, method=Agent.discrete_logits)
     discrete = distributions.masked_categorical(logits, observations.action_mask(agent.spec, obs))
@@ -228,22 +226,20 @@ def continuous_policy(agent: Agent, params, z: jax.Array, option: jax.Array, cod
     return distributions.tanh_normal(mean, log_std, bounds=bounds)
 
 
-def bootstrap_values(agent: Agent, params, obs: dict, torso_state: jax.Array | None = None):
+def bootstrap_values(agent: Agent, params, obs: dict, torso_state: jax.Array) -> tuple[jax.Array, jax.Array]:
     """Values at a state s' the rollout cannot continue from (an episode's last observation, the rollout end).
 
     Returns (V_d(s'), V_c-bootstrap(s')), each (B,). V_c(s', a', q') needs the next option and code, which are
     never drawn there; since E_{a' ~ pi_d}[V_c(s', a', q')] and V_d(s') estimate the same return, V_d(s')
     stands in for it (H-PPO's V_c(s') needs neither and is used as is). Inside a rollout the GAE of V_c
     bootstraps from the V_c of the step actually taken next (`ppo.continuous_next_values`). torso_state
-    (B, torso_width) is the GRU state after the step that led to s' (None: zeros).
+    (B, torso_width) is the GRU state after the step that led to s'.
     """
     z = agent.apply(params, obs, method=Agent.encode)
-    if torso_state is None:
-        torso_state = initial_torso_state(agent.config, z.shape[0])
-    z, _ = agent.apply(params, z, torso_state, jnp.zeros(z.shape[:-1], bool), method=Agent.features)
-    no_option = jnp.zeros(z.shape[:-1], jnp.int32)
-    no_code = jnp.zeros((*z.shape[:-1], agent.config.code_dim if agent.config.conditions_on_code else 0))
-    value_d, value_c = agent.apply(params, z, no_option, no_code, method=Agent.values)
+    x, _ = agent.apply(params, z, torso_state, jnp.zeros(z.shape[:-1], bool), method=Agent.features)
+    no_option = jnp.zeros(x.shape[:-1], jnp.int32)
+    no_code = jnp.zeros((*x.shape[:-1], agent.config.code_dim if agent.config.conditions_on_code else 0))
+    value_d, value_c = agent.apply(params, x, no_option, no_code, method=Agent.values)
     return value_d, (value_d if agent.config.conditions_on_code else value_c)
 
 
