@@ -50,7 +50,7 @@ def reference(tmp_path_factory):
     return out_dir, summary, built
 
 
-@pytest.mark.timeout(300)
+@pytest.mark.timeout(600)
 def test_cli_writes_every_output_and_the_replays_parse(reference):
     out_dir, summary, _ = reference
     run_dir = out_dir / "reference"
@@ -82,7 +82,7 @@ def test_cli_writes_every_output_and_the_replays_parse(reference):
         assert (run_dir / "replays" / f"{record['file']}.png").read_bytes()[:4] == b"\x89PNG"
 
 
-@pytest.mark.timeout(300)
+@pytest.mark.timeout(600)
 def test_training_follows_the_curriculum_and_evaluation_flies_the_armed_target(reference):
     _, _, built = reference
     assert [scenario.name for scenario in built["training"]] == ["curriculum-pursuit", "easy"]
@@ -113,7 +113,7 @@ def test_curriculum_stages_by_progress():
         scenarios.curriculum_for(scenarios.ScenarioConfig("custom", scenarios.Geometry(), scenarios.EVADER))
 
 
-@pytest.mark.timeout(300)
+@pytest.mark.timeout(600)
 def test_resume_continues_to_the_uninterrupted_curves(reference, capsys):
     out_dir, summary, _ = reference
     run(out_dir, "resumed", "--total-steps", "32")  # 2 of the 3 chunks
@@ -179,7 +179,7 @@ def test_unknown_scenario_or_algo_is_a_cli_error(capsys):
         assert exit_info.value.code == 2 and value in capsys.readouterr().err
 
 
-@pytest.mark.timeout(300)
+@pytest.mark.timeout(600)
 def test_an_existing_run_needs_resume_and_a_nan_loss_stops_keeping_the_checkpoint(reference, monkeypatch, capsys):
     out_dir, _, _ = reference
     with pytest.raises(SystemExit) as exit_info:

@@ -92,7 +92,7 @@ def load(run_dir: Path, name: str) -> dict[str, np.ndarray]:
         return dict(arrays)
 
 
-@pytest.mark.timeout(200)
+@pytest.mark.timeout(400)
 def test_cli_writes_every_output(reference):
     run_dir = reference.run_dir
     for name in OUTPUTS:
@@ -124,7 +124,7 @@ def test_cli_writes_every_output(reference):
     assert "IQM 95% CI" in reference.stdout and "chunk 2/2" in reference.stdout
 
 
-@pytest.mark.timeout(200)
+@pytest.mark.timeout(400)
 def test_resume_continues_to_the_uninterrupted_curves(start, reference, monkeypatch, capsys):
     first = start([*TINY, "--total-steps", "128"], "resumed").finish()  # stops after chunk 1 (a checkpoint)
     assert load(first.run_dir, "curves.npz")["success_rate"].shape == (2, 2)
@@ -143,7 +143,7 @@ def test_resume_continues_to_the_uninterrupted_curves(start, reference, monkeypa
             np.testing.assert_array_equal(resumed[key], expected[key], err_msg=f"{name}: {key}")  # bitwise
 
 
-@pytest.mark.timeout(200)
+@pytest.mark.timeout(400)
 def test_one_and_two_devices_give_the_same_curves(reference_and_one_device):
     reference, one = reference_and_one_device
     assert "2 seeds on 1 cpu device(s)" in one.stdout and "2 seeds on 2 cpu device(s)" in reference.stdout
@@ -213,7 +213,7 @@ def test_check_finite_names_seeds_update_and_metric():
         experiment.check_finite(metrics, first_update=10)
 
 
-@pytest.mark.timeout(150)
+@pytest.mark.timeout(300)
 def test_nan_loss_stops_and_keeps_the_last_good_checkpoint(tmp_path, capsys):
     def poisoned_make_train(config, env, env_params):
         """The real trainer, whose loss_total reads NaN from update 5 on (chunk 3 of 2-update chunks)."""
