@@ -24,7 +24,7 @@ from experiments import checkpointing
 from tart_jax.baselines.config import OFF_POLICY_ALGORITHMS, OffPolicyConfig, offpolicy_config_for
 from tart_jax.config import TrainConfig, config_for
 
-Algo = Literal["tart", "tart-no-nce", "tart-no-vq", "hppo", "paddpg", "pdqn", "mpdqn", "hyar"]
+Algo = Literal["tart", "tart-no-nce", "tart-no-vq", "hppo", "tart-no-rep", "paddpg", "pdqn", "mpdqn", "hyar"]
 SECTIONS = ("train", "offpolicy")
 
 

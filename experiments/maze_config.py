@@ -22,7 +22,8 @@ class ExperimentConfig:
     """One maze experiment: several seeds of one algorithm on one difficulty."""
 
     seeds: int = 5  # independent training runs; seed i uses PRNGKey(seed + i)
-    difficulty: Literal["easy", "medium", "hard"] = "easy"  # maze difficulty (paper Sec. IV-A)
+    # maze difficulty (paper Sec. IV-A; "-lenient": the first, uncalibrated Medium and Hard, README "Calibration")
+    difficulty: Literal["easy", "medium", "hard", "medium-lenient", "hard-lenient"] = "easy"
     algo: Algo = "tart"  # algorithm of Table I (sets train switches; the last four are off-policy baselines)
     total_steps: int | None = None  # env steps per seed (None: the preset's), rounded up to whole chunks
     preset: Literal["default", "paper", "tiny"] = "default"  # the defaults this config started from

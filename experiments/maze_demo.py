@@ -2,9 +2,10 @@
 
     python -m experiments.maze_demo --difficulty medium --num-envs 256
 
-Evaluates both policies on the difficulty's train and test layouts, prints a metrics table, and writes
+Evaluates both policies on the difficulty's train, validation and test layouts, prints a metrics table, and writes
 `metrics.json`, `config.json`, one episode PNG per policy and one visitation heatmap per policy (train
-layout 0, a fixed start and goal: the layout's farthest-apart pair, optimal path marked) to out_dir.
+layout 0, a fixed start and goal: the layout's farthest-apart pair, the shortest path without options and the
+option oracle's path marked) to out_dir.
 """
 
 from __future__ import annotations
@@ -23,15 +24,18 @@ import numpy as np
 import tyro
 
 import envs_jax.maze as maze
-from envs_jax.maze import layouts, render
+from envs_jax.maze import layouts, oracle, render
 
-SPLITS = ("train", "test")
-METRICS = ("success", "time_to_goal", "coverage", "penetrations_used", "boosts_used", "collisions", "invalid_options")
+SPLITS = ("train", "val", "test")
+METRICS = (
+    "success", "time_to_goal", "coverage", "penetrations_used", "boosts_used", "collisions", "invalid_options",
+    "oracle_time", "optimality_ratio",
+)  # fmt: skip
 
 
 @dataclasses.dataclass(frozen=True)
 class DemoConfig:
-    difficulty: Literal["easy", "medium", "hard"] = "easy"  # maze difficulty (paper Sec. IV-A)
+    difficulty: Literal["easy", "medium", "hard", "medium-lenient", "hard-lenient"] = "easy"  # paper Sec. IV-A
     num_envs: int = 1024  # parallel envs per evaluation and per heatmap
     num_steps: int = 200  # steps of every env; its first episode is scored (>= the horizon, 100, to end them all)
     seed: int = 0  # root of every random key of the run
@@ -78,6 +82,8 @@ def make_evaluate(env: maze.MazeEnv, policy: render.Policy, num_envs: int, num_s
         sums = rollout(key, params)
         episodes = jnp.sum(sums["scored"])
         means = {name: sums[name] / jnp.maximum(episodes, 1) for name in METRICS}
+        # TTG / oracle time over the successful episodes only (the env reports 0 for a failed one)
+        means["optimality_ratio"] = sums["optimality_ratio"] / jnp.maximum(sums["success"], 1)
         return means | {"episodes": episodes, "episodes_finished": sums["episodes_finished"]}
 
     return evaluate
@@ -107,6 +113,8 @@ COLUMNS = (
     ("finished", "episodes_finished", ">8d"),
     ("success", "success", ">8.3f"),
     ("TTG", "time_to_goal", ">7.2f"),
+    ("oracle", "oracle_time", ">7.2f"),
+    ("TTG/oracle", "optimality_ratio", ">10.3f"),
     ("coverage", "coverage", ">8.3f"),
     ("penetr.", "penetrations_used", ">8.3f"),
     ("boosts", "boosts_used", ">7.3f"),
@@ -115,7 +123,9 @@ COLUMNS = (
 
 
 def print_table(metrics: dict[str, dict[str, dict[str, float]]]) -> None:
-    """One row per (policy, split): scored (first) and all finished episodes, then per-episode means."""
+    """One row per (policy, split): scored (first) and all finished episodes, then per-episode means ("oracle" is
+    the option oracle's time of the same episodes' starts and goals, the upper reference: on a static layout it
+    reaches every sampled goal within the horizon)."""
     header = f"{'policy':<18} {'split':<6} " + " ".join(f"{h:>{len(format(0, spec))}}" for h, _, spec in COLUMNS)
     print(header)
     print("-" * len(header))
@@ -148,6 +158,9 @@ def main(config: DemoConfig) -> dict:
         np.asarray(train_params.walls[0]), num_background_agents=spec.num_background_agents, start=start, goal=goal
     )
     optimal = render.optimal_path(heatmap_params, 0, start, goal)
+    graph = oracle.build_graph(np.asarray(train_params.walls[0]), int(train_params.option_budget),
+                               int(train_params.option_duration))  # fmt: skip
+    oracle_route = oracle.oracle_path(graph, start, goal)
 
     key = jax.random.key(config.seed)
     metrics, pictures = {}, []
@@ -182,6 +195,7 @@ def main(config: DemoConfig) -> dict:
                 out_dir / f"heatmap_{name}.png",
                 title=f"{name}: visits on train layout 0, start {start}, goal {goal}",
                 optimal_path=optimal,
+                oracle_path=oracle_route,
             )
         )
 

@@ -85,6 +85,23 @@ def across_seeds(scores: dict[str, np.ndarray], random_seed: int = 0) -> dict[st
     """
     names = list(scores)
     matrix = np.stack([np.asarray(scores[name], np.float64) for name in names], axis=1)  # (S, metrics)
+    partial = [name for j, name in enumerate(names) if not np.isfinite(matrix[:, j]).all()]
+    if partial:
+        # a metric undefined for some seeds (NaN: e.g. the optimality ratio of a seed without a success) gets its
+        # statistics over the seeds where it is defined, and "seeds" says how many
+        complete = {name: scores[name] for name in names if name not in partial}
+        statistics = across_seeds(complete, random_seed) if complete else {}
+        for name in partial:
+            values = np.asarray(scores[name], np.float64)
+            defined = values[np.isfinite(values)]
+            if defined.size:
+                statistics[name] = {**across_seeds({name: defined}, random_seed)[name], "per_seed": values.tolist()}
+            else:
+                nan = float("nan")
+                statistics[name] = {"mean": nan, "std": nan, "iqm": nan, "ci_low": nan, "ci_high": nan,
+                                    "per_seed": values.tolist()}  # fmt: skip
+            statistics[name]["seeds"] = int(defined.size)
+        return {name: statistics[name] for name in names}
     iqm = _column_iqm(matrix)
     if matrix.shape[0] >= 2:
         from rliable import library as rly  # imported here: rliable pulls in pandas and arch (~5 s)

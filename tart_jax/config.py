@@ -10,13 +10,17 @@ Table I that shares this trainer:
 | `tart-no-nce` | yes                                        | no    | yes  | a_d, q = sg[c_i]            |
 | `tart-no-vq`  | yes (no codebook)                          | yes   | no   | a_d, sg[h_t] (unquantized)  |
 | `hppo`        | no (Fan et al. 2019)                       | no    | no   | nothing: pi_c(a_c \\| s)    |
+| `tart-no-rep` | no (a control the paper lacks)             | no    | no   | a_d only (one-hot)          |
+
+`tart-no-rep` is H-PPO whose pi_c and V_c read the one-hot a_d: what TART's code adds over plain a_d
+conditioning is TART against it, what a_d conditioning adds is it against H-PPO.
 """
 
 from __future__ import annotations
 
 import dataclasses
 
-ALGORITHMS = ("tart", "tart-no-nce", "tart-no-vq", "hppo")
+ALGORITHMS = ("tart", "tart-no-nce", "tart-no-vq", "hppo", "tart-no-rep")
 TORSOS = ("mlp", "gru")
 
 
@@ -52,6 +56,8 @@ class TrainConfig:
     use_representation: bool = True  # False: H-PPO, no encoders psi/H/P/codebook and no conditioning of pi_c, V_c
     use_nce: bool = True  # L_NCE of Eq. (6) in the loss (False: TART w/o L_NCE)
     use_vq: bool = True  # quantize h_t with the codebook and add L_VQ of Eq. (9) (False: TART w/o L_VQ)
+    # pi_c and V_c read the one-hot a_d (TART and its ablations always; without the representation: tart-no-rep)
+    condition_on_option: bool = True
     history_len: int = 4  # K: states in the context and continuous actions in the future segment (our choice)
     action_embed_dim: int = 16  # width of u_d = psi_d(a_d) and u_c = psi_c(a_c) (our choice)
     code_dim: int = 32  # d: width of h_t, p_t and the codebook entries (our choice)
@@ -88,8 +94,13 @@ class TrainConfig:
 
     @property
     def conditions_on_code(self) -> bool:
-        """pi_c and V_c see (a_d, q): TART and its ablations."""
+        """pi_c and V_c see the code q: TART and its ablations."""
         return self.use_representation
+
+    @property
+    def conditions_on_option(self) -> bool:
+        """pi_c and V_c see a_d: TART, its ablations and tart-no-rep (not H-PPO)."""
+        return self.use_representation or self.condition_on_option
 
     def validate(self) -> TrainConfig:
         """Raise ValueError naming the field of a bad value; returns self."""
@@ -116,6 +127,8 @@ class TrainConfig:
             raise ValueError(f"gae_lambda must satisfy 0 <= gae_lambda <= 1, got {self.gae_lambda}")
         if not self.use_representation and (self.use_nce or self.use_vq):
             raise ValueError("use_nce and use_vq need use_representation=True (H-PPO has no representation)")
+        if self.use_representation and not self.condition_on_option:
+            raise ValueError("condition_on_option=False needs use_representation=False (TART's pi_c reads a_d)")
         if self.torso not in TORSOS:
             raise ValueError(f"torso must be one of {list(TORSOS)}, got {self.torso!r}")
         if self.torso == "gru" and self.rollout_steps % self.gru_chunk_len:
@@ -136,8 +149,12 @@ _ALGORITHM_SWITCHES = {
     "tart": {},
     "tart-no-nce": {"use_nce": False},
     "tart-no-vq": {"use_vq": False},
-    "hppo": {"use_representation": False, "use_nce": False, "use_vq": False, "warmup_updates": 0},
-}
+    "hppo": {
+        "use_representation": False, "use_nce": False, "use_vq": False, "condition_on_option": False,
+        "warmup_updates": 0,
+    },
+    "tart-no-rep": {"use_representation": False, "use_nce": False, "use_vq": False, "warmup_updates": 0},
+}  # fmt: skip
 
 
 def configured(cls, values_by_algo: dict, algo: str, overrides: dict, kind: str = "algo"):
@@ -159,4 +176,6 @@ def algo_of(config: TrainConfig) -> str:
     """The ALGORITHMS name whose switches `config` has (for labels and file names)."""
     switches = (config.use_representation, config.use_nce, config.use_vq)
     names = {(True, True, True): "tart", (True, False, True): "tart-no-nce", (True, True, False): "tart-no-vq"}
-    return names.get(switches, "hppo" if not config.use_representation else "tart-custom")
+    if not config.use_representation:
+        return "tart-no-rep" if config.condition_on_option else "hppo"
+    return names.get(switches, "tart-custom")

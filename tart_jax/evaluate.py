@@ -111,10 +111,27 @@ def make_policy_evaluate(policy, policy_carry, env, env_params, num_envs: int, n
     return evaluate
 
 
+# Metrics that are a ratio of two episode metrics' sums, added to a summary where the env reports both: the
+# maze's optimality ratio is TTG / oracle time averaged over the successful episodes (the env reports 0 for a
+# failed one), and option timing is the share of activations that paid. NaN where the denominator is 0 (no
+# success, no activation): undefined, not zero; `experiments.reporting.across_seeds` skips such seeds.
+RATIO_METRICS = {
+    "optimality_ratio": ("optimality_ratio", "success"),
+    "penetration_timing": ("useful_penetrations", "penetrations_used"),
+    "boost_timing": ("useful_boosts", "boosts_used"),
+    "blockage_resolution": ("resolved_blockages", "blockage_penetrations"),
+}
+
+
 def summarize(result: dict) -> dict:
-    """Scalar means of an `evaluate` result (host side): each episode metric's mean, the share of decisions
-    per option, and the code perplexity / dead codes of the chosen codes."""
-    summary = {name: float(np.mean(values)) for name, values in result["episode"].items()}
+    """Scalar means of an `evaluate` result (host side): each episode metric's mean, the ratio metrics
+    (`RATIO_METRICS`), the share of decisions per option, and the code perplexity / dead codes of the chosen codes."""
+    episode = result["episode"]
+    summary = {name: float(np.mean(values)) for name, values in episode.items()}
+    for name, (numerator, denominator) in RATIO_METRICS.items():
+        if numerator in episode and denominator in episode:
+            total = float(np.sum(np.asarray(episode[denominator], np.float64)))
+            summary[name] = float(np.sum(np.asarray(episode[numerator], np.float64)) / total) if total else float("nan")
     options = np.asarray(result["option_counts"], np.float64)
     for index, share in enumerate(options / max(options.sum(), 1.0)):
         summary[f"option_share_{index}"] = float(share)

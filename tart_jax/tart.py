@@ -44,8 +44,8 @@ class Agent(nn.Module):
     def setup(self):
         c = self.config
         self.phi = networks.StateEncoder(c.channels, c.num_blocks, state_dim=c.state_dim)
-        self.actor = networks.HybridActor(self.num_actions, self.continuous_dim, c.hidden, c.conditions_on_code)
-        self.critic = networks.Critic(c.hidden, c.conditions_on_code)
+        self.actor = networks.HybridActor(self.num_actions, self.continuous_dim, c.hidden, c.conditions_on_option)
+        self.critic = networks.Critic(c.hidden, c.conditions_on_option)
         if c.torso == "gru":
             self.torso = networks.RecurrentTorso(c.gru_hidden)
         if c.use_representation:
@@ -76,11 +76,11 @@ class Agent(nn.Module):
         return self.actor.discrete_logits(z)
 
     def condition(self, option: jax.Array, code: jax.Array) -> tuple[jax.Array, jax.Array]:
-        """(one-hot a_d, q) fed to pi_c and V_c; empty (..., 0) arrays for H-PPO."""
-        if not self.config.conditions_on_code:
-            empty = jnp.zeros((*option.shape, 0), jnp.float32)
-            return empty, empty
-        return jax.nn.one_hot(option, self.num_actions), code
+        """(one-hot a_d, q) fed to pi_c and V_c; empty (..., 0) arrays where they are not read (H-PPO both,
+        tart-no-rep the code)."""
+        empty = jnp.zeros((*option.shape, 0), jnp.float32)
+        one_hot = jax.nn.one_hot(option, self.num_actions) if self.config.conditions_on_option else empty
+        return one_hot, (code if self.config.conditions_on_code else empty)
 
     def continuous_params(self, z, option, code) -> tuple[jax.Array, jax.Array]:
         """pi_c(a_c | s, a_d, q) pre-tanh mean and log_std (..., continuous_dim)."""
@@ -231,8 +231,9 @@ def bootstrap_values(agent: Agent, params, obs: dict, torso_state: jax.Array) ->
 
     Returns (V_d(s'), V_c-bootstrap(s')), each (B,). V_c(s', a', q') needs the next option and code, which are
     never drawn there; since E_{a' ~ pi_d}[V_c(s', a', q')] and V_d(s') estimate the same return, V_d(s')
-    stands in for it (H-PPO's V_c(s') needs neither and is used as is). Inside a rollout the GAE of V_c
-    bootstraps from the V_c of the step actually taken next (`ppo.continuous_next_values`). torso_state
+    stands in for it (for tart-no-rep's V_c(s', a') too; H-PPO's V_c(s') needs neither and is used as is).
+    Inside a rollout the GAE of V_c bootstraps from the V_c of the step actually taken next
+    (`ppo.continuous_next_values`). torso_state
     (B, torso_width) is the GRU state after the step that led to s'.
     """
     z = agent.apply(params, obs, method=Agent.encode)
@@ -240,7 +241,7 @@ def bootstrap_values(agent: Agent, params, obs: dict, torso_state: jax.Array) ->
     no_option = jnp.zeros(x.shape[:-1], jnp.int32)
     no_code = jnp.zeros((*x.shape[:-1], agent.config.code_dim if agent.config.conditions_on_code else 0))
     value_d, value_c = agent.apply(params, x, no_option, no_code, method=Agent.values)
-    return value_d, (value_d if agent.config.conditions_on_code else value_c)
+    return value_d, (value_d if agent.config.conditions_on_option else value_c)
 
 
 def representation_loss(

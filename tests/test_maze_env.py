@@ -36,7 +36,7 @@ def random_rollout(env, params, key, num_envs, num_steps):
     return jax.jit(run)(key)
 
 
-@pytest.mark.parametrize("difficulty", ["easy", "medium", "hard"])
+@pytest.mark.parametrize("difficulty", ["easy", "medium", "hard", "medium-lenient", "hard-lenient"])
 def test_layout_splits_are_disjoint_deterministic_and_connected(difficulty):
     splits = layouts.layout_splits(difficulty)
     assert {k: v.shape[0] for k, v in splits.items()} == {"train": 10, "val": 10, "test": 10}
@@ -55,10 +55,11 @@ def test_layout_splits_are_disjoint_deterministic_and_connected(difficulty):
     assert all(np.array_equal(again[k], splits[k]) for k in splits)
 
 
-def test_medium_and_hard_layouts_differ_from_each_other():
-    medium = {w.tobytes() for s in layouts.layout_splits("medium").values() for w in s}
-    hard = {w.tobytes() for s in layouts.layout_splits("hard").values() for w in s}
-    assert not medium & hard
+def test_no_two_difficulties_share_a_layout():
+    sets = [{w.tobytes() for s in layouts.layout_splits(name).values() for w in s} for name in layouts.DIFFICULTIES]
+    for i, first in enumerate(sets):
+        for second in sets[i + 1 :]:
+            assert not first & second
 
 
 def test_distance_table_matches_a_python_bfs():

@@ -144,6 +144,7 @@ def test_warmup_fits_only_the_representation():
         ("tart-no-nce", {"codebook", "context_projector"}, set()),
         ("tart-no-vq", {"context_projector", "future_projector", "similarity"}, {"codebook", "decoder"}),
         ("hppo", set(), {"codebook", "decoder", "context_projector", "future_projector", "similarity", "psi_d"}),
+        ("tart-no-rep", set(), {"codebook", "decoder", "context_projector", "future_projector", "similarity", "psi_d"}),
     ],
 )
 def test_ablations_share_the_trainer_and_drop_their_parts(algo, present, absent):
@@ -154,6 +155,32 @@ def test_ablations_share_the_trainer_and_drop_their_parts(algo, present, absent)
     assert present <= modules and not (absent & modules), modules
     assert ("loss_nce" in metrics) == config.use_nce and ("loss_vq" in metrics) == config.use_vq
     assert np.isfinite(metrics["loss_total"]).all()
+
+
+@pytest.mark.parametrize("algo, reads_option, reads_code", [("tart", True, True), ("tart-no-rep", True, False),
+                                                              ("hppo", False, False)])  # fmt: skip
+def test_what_pi_c_and_v_c_are_conditioned_on(algo, reads_option, reads_code):
+    """tart-no-rep: pi_c and V_c read the one-hot a_d and no code; H-PPO neither; TART both."""
+    env, env_params = maze.make("easy")
+    config = config_for(algo, **SMALL)
+    agent = ppo.make_agent(config, env)
+    obs, _ = jax.vmap(env.reset, (0, None))(jax.random.split(jax.random.key(0), 4), env_params)
+    params = agent.init(jax.random.key(1), obs)
+    z = agent.apply(params, obs, method=tart.Agent.encode)
+    code_width = config.code_dim if reads_code else 0
+    code = jax.random.normal(jax.random.key(2), (4, code_width))
+    outputs = lambda option, code: (  # noqa: E731
+        *agent.apply(params, z, option, code, method=tart.Agent.continuous_params),
+        agent.apply(params, z, option, code, method=tart.Agent.values)[1],
+    )
+    base = outputs(jnp.zeros(4, jnp.int32), code)
+    other_option = outputs(jnp.full(4, 2, jnp.int32), code)
+    assert any(not np.allclose(a, b) for a, b in zip(base, other_option, strict=True)) == reads_option
+    if reads_code:
+        other_code = outputs(jnp.zeros(4, jnp.int32), code + 1.0)
+        assert any(not np.allclose(a, b) for a, b in zip(base, other_code, strict=True))
+    input_width = params["params"]["actor"]["continuous_head"]["Dense_0"]["kernel"].shape[0]
+    assert input_width == config.state_dim + 3 * reads_option + code_width
 
 
 def test_masked_options_are_never_executed_in_training_rollouts(easy_rollouts):

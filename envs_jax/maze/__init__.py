@@ -40,7 +40,8 @@ def _split_options(options: dict) -> tuple[dict, dict]:
     known = set(EnvParams.__dataclass_fields__)
     for name in options:
         if name not in known or name in tables.TABLE_FIELDS:
-            allowed = sorted((known - set(tables.TABLE_FIELDS)) | set(_ENV_OPTIONS) | {"num_background_agents"})
+            extra = {"num_background_agents", "sampling", "max_table_bytes"}
+            allowed = sorted((known - set(tables.TABLE_FIELDS)) | set(_ENV_OPTIONS) | extra)
             raise ValueError(f"unknown maze option {name!r}; known options: {allowed}")
     return env_options, options
 
@@ -52,9 +53,15 @@ def from_walls(
     start: tuple[int, int] | None = None,
     goal: tuple[int, int] | None = None,
     background_starts: tuple[tuple[int, int], ...] = (),
+    sampling: str = "distance",
+    max_table_bytes: int = tables.MAX_TABLE_BYTES,
     **options,
 ) -> tuple[MazeEnv, EnvParams]:
-    """An env over one or more layouts, bool[H, W] or bool[L, H, W] (True = wall)."""
+    """An env over one or more layouts, bool[H, W] or bool[L, H, W] (True = wall).
+
+    sampling: how start-goal pairs are drawn (`layouts.SAMPLINGS`): "distance" (uniform among the pairs at >=
+    min_start_goal_distance) or "bands" (half the episodes need an option to finish within the horizon).
+    """
     walls = np.asarray(walls, dtype=bool)
     if walls.ndim not in (2, 3):
         raise ValueError(f"walls must be bool[H, W] or bool[L, H, W], got shape {walls.shape}")
@@ -73,13 +80,16 @@ def from_walls(
         fixed_start=start,
         fixed_goal=goal,
         background_starts=background_starts,
+        sampling=sampling,
+        max_table_bytes=max_table_bytes,
         **param_options,
     )
     return env, params
 
 
 def make(difficulty: str, split: str = "train", **options) -> tuple[MazeEnv, EnvParams]:
-    """The env of a difficulty ("easy" | "medium" | "hard") over one split's 10 layouts.
+    """The env of a difficulty ("easy" | "medium" | "hard", or the first benchmark's "medium-lenient" |
+    "hard-lenient") over one split's 10 layouts.
 
     split: "train" (training), "val" (checkpoint selection) or "test" (reported numbers). Options
     override the difficulty's defaults (obs_radius, horizon, option_budget, reward weights, ...).
@@ -90,6 +100,7 @@ def make(difficulty: str, split: str = "train", **options) -> tuple[MazeEnv, Env
     spec = layouts.DIFFICULTIES[difficulty]
     options.setdefault("num_background_agents", spec.num_background_agents)
     options.setdefault("min_start_goal_distance", spec.min_start_goal_distance)
+    options.setdefault("sampling", spec.sampling)
     return from_walls(walls, **options)
 
 

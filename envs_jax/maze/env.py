@@ -15,7 +15,7 @@ import numpy as np
 
 from envs_jax.core import Environment
 from envs_jax.maze import dynamics, planner, tables
-from envs_jax.maze.types import BOOST, NOOP, NUM_OPTIONS, PENETRATION, EnvParams, EnvState
+from envs_jax.maze.types import BLOCKAGE_STEPS, BOOST, NOOP, NUM_OPTIONS, PENETRATION, EnvParams, EnvState
 from envs_jax.spec import GRID, MASK, VECTOR, EnvSpec, ObsField
 
 VECTOR_FEATURES = (
@@ -110,13 +110,19 @@ class MazeEnv(Environment):
 
     def reset_env(self, key: jax.Array, params: EnvParams) -> tuple[dict, EnvState]:
         num_bg = self.num_background_agents
-        # one threefry call for every draw of the reset (cheap enough to run on every auto-reset)
-        bits = jax.random.bits(key, (5 + num_bg,), jnp.uint32)
+        num_bands = params.start_cells.shape[1]
+        # one threefry call for every draw of the reset (cheap enough to run on every auto-reset); the band's
+        # draw comes last and only with several bands, so one-band samplers keep their episodes
+        bits = jax.random.bits(key, (5 + num_bg + (num_bands > 1),), jnp.uint32)
         layout = (bits[0] % params.walls.shape[0]).astype(jnp.int32)
-        start_index = params.start_cells[layout, bits[1] % params.start_count[layout]].astype(jnp.int32)
-        goal_index = params.goal_cells[layout, start_index, bits[2] % params.goal_count[layout, start_index]]
+        band = (bits[5 + num_bg] % num_bands).astype(jnp.int32) if num_bands > 1 else jnp.int32(0)
+        start_index = params.start_cells[layout, band, bits[1] % params.start_count[layout, band]].astype(jnp.int32)
+        goal_index = params.goal_cells[
+            layout, band, start_index, bits[2] % params.goal_count[layout, band, start_index]
+        ].astype(jnp.int32)
         start = jnp.where(params.fixed_start >= 0, params.fixed_start, dynamics.cell_to_pos(start_index, self.width))
         goal = jnp.where(params.fixed_goal >= 0, params.fixed_goal, dynamics.cell_to_pos(goal_index, self.width))
+        start_cell, goal_cell = dynamics.pos_to_cell(start, self.width), dynamics.pos_to_cell(goal, self.width)
         background = self._place_background(bits[3:5], layout, start, goal, params)
         state = EnvState(
             layout=layout,
@@ -133,8 +139,16 @@ class MazeEnv(Environment):
             waypoints_reached=jnp.int32(0),
             episode_return=jnp.float32(0.0),
             background_pos=background,
-            background_goal=self._sample_background_goals(bits[5:], layout, background, params),
+            background_goal=self._sample_background_goals(bits[5 : 5 + num_bg], layout, background, params),
             background_moved=jnp.ones((num_bg,), bool),
+            oracle_time=params.oracle_time[layout, goal_cell, start_cell].astype(jnp.int32),
+            option_start_distance=jnp.zeros((2,), jnp.int32),
+            option_start_time=jnp.zeros((2,), jnp.int32),
+            useful_options=jnp.zeros((2,), jnp.int32),
+            blocked_streak=jnp.int32(0),
+            blockage_penetration=jnp.bool_(False),
+            blockage_penetrations=jnp.int32(0),
+            resolved_blockages=jnp.int32(0),
         )
         obs, waypoints = self._observe(state, params)
         return obs, state.replace(waypoints=waypoints)
@@ -257,6 +271,22 @@ class MazeEnv(Environment):
             + jnp.where(terminated, params.goal_reward, 0.0)
         ).astype(jnp.float32)
 
+        # Option timing. An activation "pays" when, by the step it ends (or the goal), it brought the agent closer
+        # to the goal in shortest-path steps than the steps it took: no walk without options does that. A
+        # Penetration begun after >= BLOCKAGE_STEPS steps in which only a background agent stopped the agent
+        # resolves the blockage when it ends closer to the goal than it began.
+        goal_cell = dynamics.pos_to_cell(state.goal, self.width)
+        to_goal = lambda pos: params.distance[state.layout, goal_cell, dynamics.pos_to_cell(pos, self.width)]  # noqa: E731
+        distance_before = to_goal(state.agent_pos).astype(jnp.int32)
+        distance_after = jnp.where(terminated, 0, to_goal(final)).astype(jnp.int32)
+        start_distance = jnp.where(activate, distance_before, state.option_start_distance)
+        start_time = jnp.where(activate, state.time, state.option_start_time)
+        active = jnp.array([penetrating, boosting])
+        ended = active & ((timer == 0) | terminated)
+        progress = start_distance - distance_after
+        useful = ended & (progress > time - start_time)
+        blocked = ~first_ok & enterable(state.agent_pos + move, penetrating)  # no wall nor edge: an agent
+        after_blockage = jnp.where(activate[0], state.blocked_streak >= BLOCKAGE_STEPS, state.blockage_penetration)
         background_moved = moved[1:]
         arrived = jnp.all(background == state.background_goal, axis=-1)
         fresh_goals = self._sample_background_goals(
@@ -277,6 +307,13 @@ class MazeEnv(Environment):
             background_pos=background,
             background_goal=jnp.where(arrived[:, None], fresh_goals, state.background_goal),
             background_moved=background_moved,
+            option_start_distance=start_distance,
+            option_start_time=start_time,
+            useful_options=state.useful_options + useful,
+            blocked_streak=jnp.where(blocked, state.blocked_streak + 1, 0),
+            blockage_penetration=after_blockage & ~ended[0],
+            blockage_penetrations=state.blockage_penetrations + (activate[0] & after_blockage),
+            resolved_blockages=state.resolved_blockages + (ended[0] & after_blockage & (progress[0] > 0)),
         )
         obs, waypoints = self._observe(state, params)
         state = state.replace(waypoints=waypoints)
@@ -296,9 +333,23 @@ class MazeEnv(Environment):
         return {
             "success": terminated,
             "time_to_goal": jnp.where(terminated, state.time, params.horizon),  # TTG, = horizon on failure
+            # the option oracle's time of the episode's start and goal (static layout: a lower bound on Hard)
+            "oracle_time": state.oracle_time,
+            # TTG / oracle time of a successful episode (>= 1 on static layouts), 0 for a failed one; summaries
+            # average it over the successful episodes only (`tart_jax.evaluate.summarize`)
+            # (NaN where the oracle was not computed: maps over tables.ORACLE_MAX_CELLS with sampled starts)
+            "optimality_ratio": jnp.where(
+                state.oracle_time < 0,
+                jnp.nan,
+                jnp.where(terminated, state.time / jnp.maximum(state.oracle_time, 1), 0.0),
+            ),
             "coverage": jnp.sum(state.visited & free) / params.free_count[state.layout],
             "penetrations_used": state.options_used[0],
             "boosts_used": state.options_used[1],
+            "useful_penetrations": state.useful_options[0],
+            "useful_boosts": state.useful_options[1],
+            "blockage_penetrations": state.blockage_penetrations,
+            "resolved_blockages": state.resolved_blockages,
             "collisions": state.collisions,
             "invalid_options": state.invalid_options,
             "waypoints_reached": state.waypoints_reached,

@@ -92,6 +92,23 @@ def _neighbour_min(dist: np.ndarray) -> np.ndarray:
     )
 
 
+def _free_cell_distances(walls: np.ndarray) -> np.ndarray:
+    """float64[F, F]: 4-connected shortest-path lengths between the F free cells (row-major), inf where none."""
+    from scipy.sparse import coo_matrix  # noqa: PLC0415
+    from scipy.sparse.csgraph import shortest_path  # noqa: PLC0415  (a BFS in C)
+
+    free = ~walls
+    index = np.full(walls.shape, -1)
+    index[free] = np.arange(free.sum())
+    right = free[:, :-1] & free[:, 1:]
+    down = free[:-1, :] & free[1:, :]
+    sources = np.concatenate([index[:, :-1][right], index[:-1, :][down]])
+    targets = np.concatenate([index[:, 1:][right], index[1:, :][down]])
+    count = int(free.sum())
+    graph = coo_matrix((np.ones(sources.size), (sources, targets)), shape=(count, count)).tocsr()
+    return shortest_path(graph, directed=False, unweighted=True)
+
+
 def distance_table(walls: np.ndarray) -> np.ndarray:
     """All-pairs BFS distances of one layout: int16[H*W (goal), H*W (cell)].
 
@@ -102,15 +119,12 @@ def distance_table(walls: np.ndarray) -> np.ndarray:
     height, width = walls.shape
     n = height * width
     free = ~walls
-    dist = np.full((n, height, width), UNREACHABLE, dtype=np.int16)
-    goals = np.flatnonzero(free.ravel())
-    dist[goals, goals // width, goals % width] = 0
-    while True:  # frontier relaxation; a layout needs at most its free-cell count of sweeps
-        relaxed = np.where(free, np.minimum(dist, _neighbour_min(dist) + 1), UNREACHABLE)
-        relaxed = np.minimum(relaxed, UNREACHABLE).astype(np.int16)
-        if np.array_equal(relaxed, dist):
-            break
-        dist = relaxed
+    between = _free_cell_distances(walls)
+    between = np.where(np.isfinite(between), np.minimum(between, UNREACHABLE), UNREACHABLE).astype(np.int16)
+    dist = np.full((n, n), UNREACHABLE, dtype=np.int16)
+    cells = np.flatnonzero(free.ravel())
+    dist[np.ix_(cells, cells)] = between
+    dist = dist.reshape(n, height, width)
     into_wall = np.minimum(_neighbour_min(dist) + 1, UNREACHABLE).astype(np.int16)
     dist = np.where(walls, into_wall, dist)
     dist[walls.ravel()] = UNREACHABLE
@@ -242,6 +256,26 @@ def generate_open_room(size: int, rng: np.random.Generator, num_segments: int) -
     return keep_largest_component(walls)
 
 
+def generate_long_maze(size: int, rng: np.random.Generator) -> np.ndarray:
+    """A recursive-backtracker maze without loops and without the edge corridor: long winding shortest paths.
+
+    `generate_corridor_maze` on size - 1 cells with braid 0, closed by a wall row and column to size x size.
+    Every pair of cells has one path, so a start far along it is more than T steps away without options,
+    while Penetration through the one-cell walls between neighbouring corridors cuts it short.
+    """
+    inner = generate_corridor_maze(size - 1, rng, braid=0.0)
+    return np.pad(inner, ((0, 1), (0, 1)), constant_values=True)
+
+
+# Start-goal samplers (`tables.sampling_tables`):
+#   "distance": a start uniform among cells with a goal at >= min_start_goal_distance, then such a goal uniformly;
+#   "bands": a band uniformly, then a pair of it as above. Band "near": min distance <= shortest path <= T;
+#            band "far": shortest path > T while the option oracle reaches the goal within T. A policy that never
+#            uses an option (the waypoint follower) solves the near half and none of the far half on a static
+#            layout; the oracle solves all of them (README "Calibration").
+SAMPLINGS = ("distance", "bands")
+
+
 @dataclasses.dataclass(frozen=True)
 class DifficultySpec:
     """Static settings of one difficulty (paper Sec. IV-A scenarios)."""
@@ -249,42 +283,71 @@ class DifficultySpec:
     size: int
     num_background_agents: int
     min_start_goal_distance: int
-    kind: str  # "open" or "maze"
+    kind: str  # "open", "maze" (braided, with an edge corridor) or "long-maze" (`generate_long_maze`)
     min_free_cells: int  # generated layouts with fewer free cells are skipped
+    sampling: str = "distance"  # the start-goal sampler (SAMPLINGS)
+    # generated layouts where fewer of the free-cell pairs lie beyond `long_path_steps` are skipped (so the
+    # "far" band of every layout has pairs to sample)
+    min_long_pair_share: float = 0.0
+    long_path_steps: int = 100  # the paper's horizon T
 
 
 DIFFICULTIES = {
     # Easy: 10x10 simple mazes with a trivial shortest path.
     "easy": DifficultySpec(size=10, num_background_agents=0, min_start_goal_distance=6, kind="open", min_free_cells=75),
-    # Medium: 20x20 mazes with complex layouts.
+    # Medium: 20x20 mazes with complex layouts, calibrated (README "Calibration"): loop-free corridor mazes and
+    # the "bands" sampler, so half of the episodes need options to finish within T.
     "medium": DifficultySpec(
-        size=20, num_background_agents=0, min_start_goal_distance=12, kind="maze", min_free_cells=220
+        size=20, num_background_agents=0, min_start_goal_distance=12, kind="long-maze", min_free_cells=190,
+        sampling="bands", min_long_pair_share=0.05,
     ),
     # Hard: the Medium kind with 8 background agents (congestion in narrow passages).
     "hard": DifficultySpec(
+        size=20, num_background_agents=8, min_start_goal_distance=12, kind="long-maze", min_free_cells=190,
+        sampling="bands", min_long_pair_share=0.05,
+    ),
+    # The first benchmark's Medium and Hard, kept under their own names: braided mazes whose shortest paths all
+    # fit in T, pairs by distance only. A waypoint follower that never uses an option solves every static episode.
+    "medium-lenient": DifficultySpec(
+        size=20, num_background_agents=0, min_start_goal_distance=12, kind="maze", min_free_cells=220
+    ),
+    "hard-lenient": DifficultySpec(
         size=20, num_background_agents=8, min_start_goal_distance=12, kind="maze", min_free_cells=220
     ),
-}
+}  # fmt: skip
+
+# the seed base of each difficulty's layouts: Hard's maps are not Medium's with agents added, and the lenient
+# sets keep the layouts they had
+SEED_BASES = {"easy": 0, "medium": 2_000_000, "hard": 3_000_000, "medium-lenient": 0, "hard-lenient": 1_000_000}
 
 
 def _generate(spec: DifficultySpec, seed: int) -> np.ndarray:
     rng = np.random.default_rng(seed)
     if spec.kind == "open":
         return generate_open_room(spec.size, rng, num_segments=int(rng.integers(3, 6)))
+    if spec.kind == "long-maze":
+        return generate_long_maze(spec.size, rng)
     return generate_corridor_maze(spec.size, rng, braid=float(rng.uniform(0.08, 0.2)))
+
+
+def long_pair_share(walls: np.ndarray, steps: int) -> float:
+    """The share of ordered pairs of distinct free cells whose shortest path is longer than `steps`."""
+    distance = _free_cell_distances(walls)
+    count = distance.shape[0]
+    return float(((distance > steps) & np.isfinite(distance)).sum() / max(count * (count - 1), 1))
 
 
 @functools.cache
 def layout_splits(difficulty: str) -> dict[str, np.ndarray]:
     """The train / val / test layouts of a difficulty: {split: bool[10, H, W]}, disjoint, deterministic.
 
-    Hard uses the same kind of maze as Medium but its own seeds (seed base 1_000_000), so its maps are
-    not Medium's maps with agents added.
+    Each difficulty has its own seed base (SEED_BASES): Hard uses the same kind of maze as Medium but its own
+    seeds, so its maps are not Medium's maps with agents added.
     """
     if difficulty not in DIFFICULTIES:
         raise ValueError(f"unknown maze difficulty {difficulty!r}; choose one of {sorted(DIFFICULTIES)}")
     spec = DIFFICULTIES[difficulty]
-    base = 1_000_000 if difficulty == "hard" else 0
+    base = SEED_BASES[difficulty]
     seen: set[bytes] = set()
     splits = {}
     for split, offset in SPLIT_SEED_OFFSETS.items():
@@ -294,6 +357,8 @@ def layout_splits(difficulty: str) -> dict[str, np.ndarray]:
             seed += 1
             key = walls.tobytes()
             if key in seen or (~walls).sum() < spec.min_free_cells:
+                continue
+            if spec.min_long_pair_share and long_pair_share(walls, spec.long_path_steps) < spec.min_long_pair_share:
                 continue
             seen.add(key)
             layouts.append(walls)

@@ -156,10 +156,13 @@ def render_heatmap(
     path_to_png: str | Path,
     title: str = "",
     optimal_path: np.ndarray | None = None,
+    oracle_path=None,
 ) -> Path:
     """Draw a visitation heatmap (white = never, red = often) over bool[H, W] walls and write it as a PNG.
 
-    counts: number[H, W] visits per cell; optimal_path: optional int[K, 2] cells, marked with triangles.
+    counts: number[H, W] visits per cell; optimal_path: optional int[K, 2] cells of the shortest path without
+    options, marked with triangles; oracle_path: an optional `oracle.OraclePath` (the fewest decision steps with
+    options), its cells after each step marked with green dots and its activations with the options' markers.
     """
     walls = np.asarray(walls, bool)
     figure, axes = _new_axes(walls, title)
@@ -176,6 +179,19 @@ def render_heatmap(
         )
         for text, (row, col) in (("S", cells[0]), ("G", cells[-1])):
             axes.annotate(text, (col, row), xytext=(-9, 5), fontsize=10, color="tab:blue", **LABEL_STYLE)
+    if oracle_path is not None:
+        cells = np.asarray(oracle_path.cells)
+        options = np.asarray(oracle_path.options)
+        axes.plot(cells[:, 1], cells[:, 0], color="tab:green", linewidth=1.0, alpha=0.7, linestyle="--")
+        uses = ", ".join(f"{int((options == o).sum())} {OPTION_STYLES[o][0].lower()}" for o in sorted(OPTION_STYLES))
+        label = f"oracle path ({oracle_path.steps} steps: {uses})"
+        axes.scatter(cells[:, 1], cells[:, 0], s=30, marker="o", color="tab:green", edgecolor="white", zorder=6,
+                     label=label)  # fmt: skip
+        for option, (name, marker, color) in OPTION_STYLES.items():
+            chosen = cells[:-1][options == option]
+            if len(chosen):
+                _mark(axes, chosen, f"oracle {name.lower()}", marker, color, 90, zorder=7)
+    if optimal_path is not None or oracle_path is not None:
         axes.legend(loc="upper center", bbox_to_anchor=(0.5, -0.02), fontsize=8, frameon=False)
     return _save_atomically(figure, path_to_png)
 

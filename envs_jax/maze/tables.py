@@ -5,7 +5,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
-from envs_jax.maze import layouts
+from envs_jax.maze import layouts, oracle
 from envs_jax.maze.types import EnvParams
 
 # Channel-0 values of the local observation. Walls and path follow Learn-to-Follow (walls -1, path +1);
@@ -13,6 +13,26 @@ from envs_jax.maze.types import EnvParams
 FREE_VALUE, WALL_VALUE, OUTSIDE_VALUE, PATH_VALUE = 0.0, -1.0, -2.0, 1.0
 
 NUM_PERMUTATIONS = 64  # random free-cell orders per layout for placing background agents
+
+# The env gathers from all-pairs tables (C = H * W cells: distances, next hops, path drawings, sampling lists,
+# oracle times), so their memory grows with C^2: about 34 bytes per (layout, cell, cell) with the default
+# observation radius, 1.4 GB for one 80x80 map. Maps whose tables would pass this limit are refused up front with
+# the estimate (the `max_table_bytes` option raises it); the default fits a 60x60 map in about 0.5 GB.
+MAX_TABLE_BYTES = 1 << 30
+# The oracle searches from every start at once (`oracle.oracle_times`); its work grows with C^2 as well. Maps with
+# more cells get it for a fixed start only (one search); their sampled episodes report oracle_time -1 ("not
+# computed") and cannot use sampling="bands".
+ORACLE_MAX_CELLS = 900
+
+
+def table_bytes(num_layouts: int, height: int, width: int, obs_radius: int, bands: int, window_field: bool) -> int:
+    """The bytes of `build_params`' all-pairs tables for these shapes (the estimate checked against the limit)."""
+    cells = height * width
+    path_words = 0 if window_field else ((2 * obs_radius + 3) ** 2 + 31) // 32
+    field = (height + 2 * obs_radius + 2) * (width + 2 * obs_radius + 2) * 2 if window_field else 0
+    per_pair = 2 + 2 + 4 * path_words + 2 * bands + 2  # distance, next_hop, path_bits, goal_cells, oracle_time
+    return num_layouts * (cells * cells * per_pair + cells * field)
+
 
 # EnvParams fields built here from the layouts; every other field is a user-settable option.
 TABLE_FIELDS = (
@@ -27,6 +47,7 @@ TABLE_FIELDS = (
     "start_count",
     "goal_cells",
     "goal_count",
+    "oracle_time",
     "component_cells",
     "component_offset",
     "component_size",
@@ -45,6 +66,34 @@ def _padded_lists(masks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     first = order[..., :1]
     padded = np.where(np.arange(masks.shape[-1]) < counts[..., None], order, first)
     return padded.astype(np.int16), counts
+
+
+def sampling_tables(bands: np.ndarray) -> dict[str, np.ndarray]:
+    """The reset's start-goal tables from bool[L, K (band), C (goal), C (start)] masks of the pairs of each band:
+    start_cells [L, K, C] (starts with a goal in the band, padded), start_count [L, K], goal_cells [L, K, C, C]
+    (each start's goals in the band, padded) and goal_count [L, K, C]."""
+    start_cells, start_count = _padded_lists(bands.any(axis=2))
+    goal_cells, goal_count = _padded_lists(np.swapaxes(bands, 2, 3))
+    return {"start_cells": start_cells, "start_count": start_count, "goal_cells": goal_cells, "goal_count": goal_count}
+
+
+def pair_bands(pair_ok: np.ndarray, distance: np.ndarray, oracle_time: np.ndarray, sampling: str, horizon: int):
+    """bool[L, K, C (goal), C (start)]: the pairs of each band of a sampler (`layouts.SAMPLINGS`) among the
+    allowed pairs bool[L, C, C]. Raises ValueError naming a layout whose band is empty."""
+    if sampling == "distance":
+        return pair_ok[:, None]
+    if sampling != "bands":
+        raise ValueError(f"unknown start-goal sampling {sampling!r}; choose one of {list(layouts.SAMPLINGS)}")
+    near = pair_ok & (distance <= horizon)
+    far = pair_ok & (distance > horizon) & (oracle_time <= horizon)
+    for index in range(pair_ok.shape[0]):
+        for name, band in (("near", near), ("far", far)):
+            if not band[index].any():
+                raise ValueError(
+                    f"layout {index} has no start/goal pair in the {name!r} band of sampling='bands' (near: shortest "
+                    f"path <= horizon {horizon}; far: longer, and the option oracle within it); use sampling='distance'"
+                )
+    return np.stack([near, far], axis=1)
 
 
 def _component_tables(walls: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -106,6 +155,8 @@ def build_params(
     fixed_start: tuple[int, int] | None = None,
     fixed_goal: tuple[int, int] | None = None,
     background_starts: tuple[tuple[int, int], ...] = (),
+    sampling: str = "distance",
+    max_table_bytes: int = MAX_TABLE_BYTES,
     **reward_and_options,
 ) -> EnvParams:
     """Precompute the tables of bool[L, H, W] layouts and validate that episodes can be sampled.
@@ -133,6 +184,15 @@ def build_params(
         if walls[:, cell[0], cell[1]].any():
             raise ValueError(f"{name} {cell} is a wall cell")
     cells = height * width
+    uses_window_field = num_background_agents > 0 and planner_sweeps > 0
+    needed_bytes = table_bytes(num_layouts, height, width, obs_radius, 2 if sampling == "bands" else 1,
+                               uses_window_field)  # fmt: skip
+    if needed_bytes > max_table_bytes:
+        raise ValueError(
+            f"{num_layouts} layout(s) of {height}x{width} cells need about {needed_bytes / 2**20:.0f} MB of lookup "
+            f"tables (all-pairs distances, next hops and path drawings grow with the square of the cell count), "
+            f"over the limit of {max_table_bytes / 2**20:.0f} MB; use a smaller map or raise max_table_bytes"
+        )
     distance = np.stack([layouts.distance_table(w) for w in walls])
     next_hop = np.stack([layouts.next_hop_table(w, d) for w, d in zip(walls, distance, strict=True)])
 
@@ -166,8 +226,24 @@ def build_params(
                 f"layout {index} has no start/goal pair at shortest-path distance >= "
                 f"{min_start_goal_distance}; lower min_start_goal_distance"
             )
-    start_cells, start_count = _padded_lists(start_ok)
-    goal_cells, goal_count = _padded_lists(np.swapaxes(pair_ok, 1, 2))
+    setting = lambda name: reward_and_options.get(name, EnvParams.__dataclass_fields__[name].default)  # noqa: E731
+    budget, duration, horizon = setting("option_budget"), setting("option_duration"), setting("horizon")
+    # the oracle searches from the starts an episode can have (every start when they are sampled)
+    starts = [np.flatnonzero(start_ok[index]) for index in range(num_layouts)]
+    if fixed_start is not None or cells <= ORACLE_MAX_CELLS:
+        oracle_time = np.stack(
+            [oracle.layout_oracle_times(w, budget, duration, s) for w, s in zip(walls, starts, strict=True)]
+        )
+    elif sampling == "bands":
+        raise ValueError(
+            f"sampling='bands' needs the option oracle, computed for maps of at most {ORACLE_MAX_CELLS} cells "
+            f"(or a fixed start); this map has {cells}: use sampling='distance'"
+        )
+    else:
+        oracle_time = np.full((num_layouts, cells, cells), -1, np.int16)  # not computed
+    if fixed_start is not None and sampling != "distance":
+        sampling = "distance"  # one pair: nothing to sample
+    sampling_arrays = sampling_tables(pair_bands(pair_ok, distance, oracle_time, sampling, horizon))
     comp = [_component_tables(w) for w in walls]
     # fixed seed: the same params on every machine; 64 orders x any rotation gives varied placements
     rng = np.random.default_rng(20_240_601)
@@ -181,7 +257,6 @@ def build_params(
     r = obs_radius
     local_base = np.pad(base, [(0, 0), (r, r), (r, r)], constant_values=OUTSIDE_VALUE)
     # the padded field is read by the Bellman-Ford planner only (Hard with planner_sweeps > 0)
-    uses_window_field = num_background_agents > 0 and planner_sweeps > 0
     if uses_window_field:
         free_distance = np.where(
             walls.reshape(num_layouts, 1, height, width),
@@ -214,10 +289,8 @@ def build_params(
         distance_padded=jnp.asarray(distance_padded),
         relocation_cells=jnp.asarray(relocation),
         path_bits=jnp.asarray(path_bits),
-        start_cells=jnp.asarray(start_cells),
-        start_count=jnp.asarray(start_count),
-        goal_cells=jnp.asarray(goal_cells),
-        goal_count=jnp.asarray(goal_count),
+        **{name: jnp.asarray(array) for name, array in sampling_arrays.items()},
+        oracle_time=jnp.asarray(oracle_time),
         component_cells=jnp.asarray(np.stack([c[0] for c in comp])),
         component_offset=jnp.asarray(np.stack([c[1] for c in comp])),
         component_size=jnp.asarray(np.stack([c[2] for c in comp])),

@@ -9,6 +9,8 @@ from flax import struct
 NOOP, PENETRATION, BOOST = 0, 1, 2
 NUM_OPTIONS = 3
 OPTION_NAMES = ("noop", "penetration", "boost")
+# steps in a row a background agent must have blocked the agent for a Penetration to count as resolving a blockage
+BLOCKAGE_STEPS = 3
 
 
 @struct.dataclass
@@ -26,10 +28,12 @@ class EnvParams:
     distance_padded: jax.Array  # int16[L, C, H + 2r + 2, W + 2r + 2]: free-cell distances, padded (Bellman-Ford only)
     relocation_cells: jax.Array  # int16[L, C, N + 1]: nearest free cells of each cell, nearest first
     path_bits: jax.Array  # uint32[L, C (goal), C (cell), ceil((m + 2)^2 / 32)]: static path drawings
-    start_cells: jax.Array  # int16[L, C]: cells with a goal at >= min distance, padded with the first one
-    start_count: jax.Array  # int32[L]
-    goal_cells: jax.Array  # int16[L, C (start), C]: valid goals of each start, padded
-    goal_count: jax.Array  # int32[L, C (start)]
+    # start-goal sampling in K bands (K = 1 for sampling="distance"; `tables.pair_bands`), a band drawn uniformly
+    start_cells: jax.Array  # int16[L, K, C]: cells with a goal in the band, padded with the first one
+    start_count: jax.Array  # int32[L, K]
+    goal_cells: jax.Array  # int16[L, K, C (start), C]: the band's goals of each start, padded
+    goal_count: jax.Array  # int32[L, K, C (start)]
+    oracle_time: jax.Array  # int16[L, C (goal), C (start)]: the option oracle's steps (`oracle`), static layout
     component_cells: jax.Array  # int16[L, C]: free cells grouped by connected component
     component_offset: jax.Array  # int32[L, C]: where a cell's component starts in component_cells
     component_size: jax.Array  # int32[L, C]: size of a cell's component (0 on walls)
@@ -70,3 +74,13 @@ class EnvState:
     background_pos: jax.Array  # int32[N, 2]
     background_goal: jax.Array  # int32[N, 2]
     background_moved: jax.Array  # bool[N]: moved on the last step (POGEMA's A* stuck rule)
+    oracle_time: jax.Array  # int32: the option oracle's steps from this episode's start to its goal
+    # option timing (`MazeEnv.transition`): each activation's shortest-path distance to the goal and time when
+    # it began, the activations that paid, and Hard's blockages (steps in a row a background agent blocked)
+    option_start_distance: jax.Array  # int32[2]
+    option_start_time: jax.Array  # int32[2]
+    useful_options: jax.Array  # int32[2]: activations of [Penetration, Boost] that beat walking
+    blocked_streak: jax.Array  # int32: steps in a row whose first sub-move only a background agent stopped
+    blockage_penetration: jax.Array  # bool: the active Penetration began after >= BLOCKAGE_STEPS blocked steps
+    blockage_penetrations: jax.Array  # int32: Penetrations begun after a blockage
+    resolved_blockages: jax.Array  # int32: of those, the ones that brought the agent closer to the goal
