@@ -20,6 +20,7 @@ import pytest
 import experiments
 from experiments import checkpointing, reporting
 from experiments import maze as experiment
+from tart_jax import evaluate as evaluation
 from tart_jax import ppo
 
 REPOSITORY = Path(__file__).resolve().parents[1]
@@ -247,3 +248,28 @@ def test_statistics_across_seeds():
     assert statistics["time_to_goal"]["ci_low"] == statistics["time_to_goal"]["ci_high"] == 7.0
     single = reporting.across_seeds({"success": np.array([0.8])})["success"]
     assert single["std"] == 0.0 and single["ci_low"] == single["ci_high"] == single["iqm"] == 0.8
+
+
+@pytest.mark.timeout(60)
+def test_statistics_across_seeds_skip_the_seeds_where_a_metric_is_undefined():
+    """A NaN per-seed value (the optimality ratio of a seed without a success) leaves that seed out of that
+    metric's statistics only, and "seeds" counts the ones used; the other metrics keep every seed."""
+    scores = {"success": np.array([0.0, 0.5, 1.0]), "optimality_ratio": np.array([np.nan, 2.0, 4.0]),
+              "blockage_resolution": np.full(3, np.nan)}  # fmt: skip
+    statistics = reporting.across_seeds(scores)
+    assert list(statistics) == list(scores)
+    assert np.isclose(statistics["success"]["mean"], 0.5) and "seeds" not in statistics["success"]
+    ratio = statistics["optimality_ratio"]
+    assert ratio["seeds"] == 2 and np.isclose(ratio["mean"], 3.0) and np.isnan(ratio["per_seed"][0])
+    assert statistics["blockage_resolution"]["seeds"] == 0 and np.isnan(statistics["blockage_resolution"]["mean"])
+
+
+@pytest.mark.timeout(60)
+def test_summaries_average_the_ratio_metrics_over_their_denominators():
+    episode = {"success": np.array([1, 0, 1, 1]), "optimality_ratio": np.array([1.0, 0.0, 2.0, 3.0]),
+               "penetrations_used": np.array([2, 0, 1, 1]), "useful_penetrations": np.array([1, 0, 0, 1]),
+               "boosts_used": np.zeros(4), "useful_boosts": np.zeros(4)}  # fmt: skip
+    summary = evaluation.summarize({"episode": episode, "option_counts": np.ones(3)})
+    assert np.isclose(summary["optimality_ratio"], 2.0)  # over the 3 successes, not the 4 episodes
+    assert np.isclose(summary["penetration_timing"], 0.5)  # 2 of 4 activations paid
+    assert np.isnan(summary["boost_timing"]) and "blockage_resolution" not in summary
