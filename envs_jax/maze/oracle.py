@@ -48,13 +48,19 @@ class StateGraph:
         return self.successor.shape[0]
 
     def state_index(self, cell, penetrations_left, boosts_left, penetration_timer=0, boost_timer=0):
-        levels, timers = self.option_budget + 1, max(self.option_duration, 1)
-        return (((np.asarray(cell) * levels + penetrations_left) * levels + boosts_left) * timers
-                + penetration_timer) * timers + boost_timer  # fmt: skip
+        return _encode(cell, penetrations_left, boosts_left, penetration_timer, boost_timer, self.option_budget,
+                       self.option_duration)  # fmt: skip
 
     def start_state(self, cell):
         """The state an episode starts in at `cell`: every use left, nothing active."""
         return self.state_index(cell, self.option_budget, self.option_budget)
+
+
+def _encode(cell, penetrations_left, boosts_left, penetration_timer, boost_timer, option_budget, option_duration):
+    """The state index of (cell, uses left, active steps left); `_decode` is its inverse over every state."""
+    levels, timers = option_budget + 1, max(option_duration, 1)
+    return (((np.asarray(cell) * levels + penetrations_left) * levels + boosts_left) * timers
+            + penetration_timer) * timers + boost_timer  # fmt: skip
 
 
 def _decode(num_cells: int, option_budget: int, option_duration: int) -> tuple[np.ndarray, ...]:
@@ -122,11 +128,11 @@ def build_graph(walls: np.ndarray, option_budget: int, option_duration: int) -> 
     first, final, budget_after, timer_after = move_rules(
         walls, relocation, pos[:, None], budget[:, None], timer[:, None], option[None], direction[None], option_duration
     )
-    graph_indexer = StateGraph(walls, option_budget, option_duration, None, None, None)
     final_cell = final[..., 0] * width + final[..., 1]
-    successor = graph_indexer.state_index(
-        final_cell, budget_after[..., 0], budget_after[..., 1], timer_after[..., 0], timer_after[..., 1]
-    ).astype(np.int32)
+    successor = _encode(
+        final_cell, budget_after[..., 0], budget_after[..., 1], timer_after[..., 0], timer_after[..., 1],
+        option_budget, option_duration,
+    ).astype(np.int32)  # fmt: skip
     first_cell = first[..., 0] * width + first[..., 1]
     hits = np.stack([first_cell, final_cell], -1).astype(np.int32)
     free = ~walls.ravel()
