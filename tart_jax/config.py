@@ -22,6 +22,7 @@ import dataclasses
 
 ALGORITHMS = ("tart", "tart-no-nce", "tart-no-vq", "hppo", "tart-no-rep")
 TORSOS = ("mlp", "gru")
+HARD_NEGATIVES = ("none", "reversed")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -59,6 +60,9 @@ class TrainConfig:
     # pi_c and V_c read the one-hot a_d (TART and its ablations always; without the representation: tart-no-rep)
     condition_on_option: bool = True
     history_len: int = 4  # K: states in the context and continuous actions in the future segment (our choice)
+    # extra InfoNCE negatives per anchor (our addition; the paper's in-batch negatives only: "none"):
+    # "reversed", the anchor's own future window in reverse time order (same actions, wrong order)
+    nce_hard_negatives: str = "none"
     action_embed_dim: int = 16  # width of u_d = psi_d(a_d) and u_c = psi_c(a_c) (our choice)
     code_dim: int = 32  # d: width of h_t, p_t and the codebook entries (our choice)
     num_codes: int = 16  # M: codebook entries, tactical modes (our choice; perplexity and dead codes are logged)
@@ -129,6 +133,14 @@ class TrainConfig:
             raise ValueError("use_nce and use_vq need use_representation=True (H-PPO has no representation)")
         if self.use_representation and not self.condition_on_option:
             raise ValueError("condition_on_option=False needs use_representation=False (TART's pi_c reads a_d)")
+        if self.nce_hard_negatives not in HARD_NEGATIVES:
+            raise ValueError(
+                f"nce_hard_negatives must be one of {list(HARD_NEGATIVES)}, got {self.nce_hard_negatives!r}"
+            )
+        if self.nce_hard_negatives != "none" and self.history_len < 2:
+            raise ValueError(
+                "nce_hard_negatives='reversed' needs history_len >= 2 (a window of one action has no order)"
+            )
         if self.torso not in TORSOS:
             raise ValueError(f"torso must be one of {list(TORSOS)}, got {self.torso!r}")
         if self.torso == "gru" and self.rollout_steps % self.gru_chunk_len:

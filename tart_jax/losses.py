@@ -148,6 +148,8 @@ def info_nce(
     temperature: float | jax.Array,
     positive_mask: jax.Array,
     valid_mask: jax.Array,
+    hard_negatives: jax.Array | None = None,
+    hard_valid: jax.Array | None = None,
 ) -> tuple[jax.Array, dict[str, jax.Array]]:
     """Multi-positive InfoNCE (Eq. (6) with TACO-style adjacent-segment positives, Sec. III-B).
 
@@ -162,6 +164,8 @@ def info_nce(
         temperature: () tau > 0.
         positive_mask: (N, N) bool, [i, j] True when candidate j is a positive for anchor i.
         valid_mask: (N,) bool, False for segments crossing an episode boundary or the rollout end.
+        hard_negatives: optional (N, E, D) extra candidates of each anchor, negatives only (added to its
+            denominator); hard_valid (N, E) bool says which of them count.
 
     Returns:
         loss: () mean over counted anchors (valid, with a valid positive); 0 when none is counted.
@@ -176,6 +180,14 @@ def info_nce(
     logits = bilinear_similarity(anchors, candidates, w, temperature)  # (N, N)
     valid_pairs = valid_mask[:, None] & valid_mask[None, :]  # (N, N)
     positive_pairs = positive_mask.astype(bool) & valid_pairs  # (N, N)
+    if hard_negatives is not None:
+        chex.assert_shape(hard_negatives, (num, None, anchors.shape[1]))
+        # s(h_i, x_ie) = h_i^T W x_ie / tau, the same similarity as the in-batch candidates
+        extra = jnp.einsum("nd,de,nke->nk", anchors, w, hard_negatives) / temperature
+        extra_valid = hard_valid.astype(bool) & valid_mask[:, None]
+        logits = jnp.concatenate([logits, extra], axis=1)  # (N, N + E)
+        valid_pairs = jnp.concatenate([valid_pairs, extra_valid], axis=1)
+        positive_pairs = jnp.concatenate([positive_pairs, jnp.zeros_like(extra_valid)], axis=1)
     log_denominator = jax.nn.logsumexp(jnp.where(valid_pairs, logits, _MASKED_LOGIT), axis=1)  # (N,)
     log_numerator = jax.nn.logsumexp(jnp.where(positive_pairs, logits, _MASKED_LOGIT), axis=1)  # (N,)
     counted = jnp.any(positive_pairs, axis=1)  # (N,): valid anchor with at least one valid positive

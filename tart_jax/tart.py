@@ -276,7 +276,17 @@ def representation_loss(
         future, future_valid = segments.future_windows(jnp.tanh(pre_tanh), done, k)  # (T, B, K, D), (T, B)
         p = agent.apply(params, future, method=Agent.future)  # (T, B, code_dim)
         w = agent.apply(params, method=Agent.bilinear_w)
-        nce, nce_aux = grouped_info_nce(h, p, future_valid, segments.episode_ids(done), w, config, shuffle_key)
+        hard = None
+        if config.nce_hard_negatives == "reversed":
+            # the anchor's own future with its time order reversed: the same actions, the wrong order, so a
+            # projector that only sums up the actions cannot tell it from the positive (a window whose reversal
+            # equals it, e.g. one heading held K steps, is left out)
+            reversed_future = future[:, :, ::-1]
+            differs = jnp.any(jnp.abs(reversed_future - future) > 1e-6, axis=(-2, -1))
+            hard = (agent.apply(params, reversed_future, method=Agent.future)[:, :, None], differs[:, :, None])
+        nce, nce_aux = grouped_info_nce(
+            h, p, future_valid, segments.episode_ids(done), w, config, shuffle_key, hard_negatives=hard
+        )
         total = total + config.lambda_nce * nce
         metrics |= {"loss_nce": nce, "nce_accuracy": nce_aux["nce_accuracy"]}
     if config.use_vq and "vq" in terms:
@@ -295,8 +305,9 @@ def representation_loss(
 
 
 def grouped_info_nce(
-    h: jax.Array, p: jax.Array, valid: jax.Array, episode_id: jax.Array, w: jax.Array, config: TrainConfig, key
-) -> tuple[jax.Array, dict]:
+    h: jax.Array, p: jax.Array, valid: jax.Array, episode_id: jax.Array, w: jax.Array, config: TrainConfig, key,
+    hard_negatives: tuple[jax.Array, jax.Array] | None = None,
+) -> tuple[jax.Array, dict]:  # fmt: skip
     """InfoNCE (Eq. 6) over blocks of `nce_envs` env columns: each block's T * nce_envs segments are one batch.
 
     Negatives come from the other steps and envs of the block; positives add the adjacent segments of the same
@@ -305,6 +316,7 @@ def grouped_info_nce(
 
     Args:
         h, p: (T, B, D) contexts and futures; valid, episode_id: (T, B); w: (D, D); key: PRNG key.
+        hard_negatives: optional ((T, B, E, D) extra negatives of each anchor, (T, B, E) bool which count).
 
     Returns:
         (loss, aux): the mean over all counted anchors of all blocks, and the pooled "nce_accuracy".
@@ -319,7 +331,12 @@ def grouped_info_nce(
     flat_index = jnp.arange(num_steps * group)
     step, env = flat_index // group, flat_index % group  # flatten_time_env order
 
-    def block(h, p, valid, episode_id, key):
+    if hard_negatives is None:
+        hard, hard_valid = jnp.zeros((num_steps, num_envs, 0, h.shape[-1])), jnp.zeros((num_steps, num_envs, 0), bool)
+    else:
+        hard, hard_valid = hard_negatives
+
+    def block(h, p, valid, episode_id, hard, hard_valid, key):
         # the temporal shuffle: one permutation of the block's segments, with the positive mask built from the
         # permuted ids (equal to permuting the mask's rows and columns, segments.shuffle_negatives, minus an
         # (N, N) gather); the full-block InfoNCE below is invariant to it (tests/test_segments.py)
@@ -327,11 +344,14 @@ def grouped_info_nce(
         flat = segments.flatten_time_env
         valid, episode_id = jnp.ravel(valid)[order], jnp.ravel(episode_id)[order]
         positives = segments.positive_mask_from_ids(step[order], env[order], episode_id, valid, config.positive_window)
-        loss, aux = losses.info_nce(flat(h)[order], flat(p)[order], w, config.temperature, positives, valid)
+        extra = (flat(hard)[order], flat(hard_valid)[order]) if hard.shape[-2] else (None, None)
+        loss, aux = losses.info_nce(flat(h)[order], flat(p)[order], w, config.temperature, positives, valid, *extra)
         return loss, aux["nce_accuracy"], aux["num_valid"].astype(jnp.float32)
 
     keys = jax.random.split(key, num_groups)
-    loss, accuracy, counted = jax.vmap(block)(split(h), split(p), split(valid), split(episode_id), keys)
+    loss, accuracy, counted = jax.vmap(block)(
+        split(h), split(p), split(valid), split(episode_id), split(hard), split(hard_valid), keys
+    )
     weights = counted / jnp.maximum(counted.sum(), 1.0)
     return jnp.sum(weights * loss), {"nce_accuracy": jnp.sum(weights * accuracy), "num_valid": counted.sum()}
 

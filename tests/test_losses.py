@@ -222,6 +222,31 @@ def test_info_nce_matches_numpy_loops(seed):
     assert int(aux["num_valid"]) == expected_count
 
 
+def test_info_nce_hard_negatives_join_each_anchors_denominator_only():
+    """Extra per-anchor negatives (`TrainConfig.nce_hard_negatives`): the numpy loops with anchor i's own extra
+    logits added to its denominator, never to its numerator; invalid extras change nothing."""
+    anchors, candidates, w, positive_mask, valid_mask = random_nce_batch(6)
+    rng = np.random.default_rng(7)
+    hard = rng.normal(size=(len(anchors), 2, anchors.shape[1])).astype(np.float32)
+    hard_valid = rng.random((len(anchors), 2)) < 0.7
+    loss, aux = jax.jit(losses.info_nce)(anchors, candidates, w, 0.5, positive_mask, valid_mask, hard, hard_valid)
+    logits = bilinear_reference(anchors, candidates, w, 0.5)
+    total, count = 0.0, 0
+    for i in range(len(anchors)):
+        positives = [j for j in range(len(anchors)) if valid_mask[i] and valid_mask[j] and positive_mask[i, j]]
+        if not positives:
+            continue
+        denominator = sum(math.exp(logits[i, j]) for j in range(len(anchors)) if valid_mask[j])
+        denominator += sum(math.exp(float(anchors[i] @ w @ hard[i, e]) / 0.5) for e in range(2) if hard_valid[i, e])
+        total += -math.log(sum(math.exp(logits[i, j]) for j in positives) / denominator)
+        count += 1
+    np.testing.assert_allclose(loss, total / count, rtol=1e-5, atol=1e-4)
+    plain, _ = losses.info_nce(anchors, candidates, w, 0.5, positive_mask, valid_mask)
+    assert float(loss) > float(plain)
+    none_valid, _ = losses.info_nce(anchors, candidates, w, 0.5, positive_mask, valid_mask, hard, hard_valid & False)
+    np.testing.assert_allclose(none_valid, plain, **TOLERANCE)
+
+
 def test_info_nce_invalid_candidates_are_masked_not_padded():
     anchors, candidates, w, positive_mask, valid_mask = random_nce_batch(5)
     loss, _ = losses.info_nce(anchors, candidates, w, 0.5, positive_mask, valid_mask)

@@ -116,6 +116,34 @@ def test_gradient_routing_of_the_fused_loss(easy_rollouts):
     chex.assert_trees_all_close(fused, jax.tree.map(lambda a, b, c: a + b + c, rl, nce, vq), atol=1e-5)
 
 
+def test_reversed_hard_negatives_enter_l_nce_and_keep_its_gradient_routing(easy_rollouts):
+    """nce_hard_negatives='reversed' adds each anchor's own future in reverse order as a negative: L_NCE grows
+    (a larger denominator, same numerator) and its gradient still reaches exactly the modules of plain L_NCE."""
+    import dataclasses  # noqa: PLC0415
+
+    config, parts, runner, data = easy_rollouts
+    batch = jax.tree.map(lambda x: x[:, : config.envs_per_minibatch], data)
+    hard_config = dataclasses.replace(config, nce_hard_negatives="reversed").validate()
+
+    def nce(config):
+        loss_fn = ppo.make_loss_fn(config, parts.agent.clone(config=config), ("nce",))
+        value = lambda p: loss_fn(p, batch, jnp.float32(1.0), jax.random.PRNGKey(0))  # noqa: E731
+        (loss, (metrics, *_)), grads = jax.value_and_grad(value, has_aux=True)(runner.params)
+        return float(metrics["loss_nce"]), grads
+
+    plain_loss, plain_grads = nce(config)
+    hard_loss, hard_grads = nce(hard_config)
+    assert hard_loss > plain_loss
+    for module in plain_grads["params"]:
+        plain = float(sum(jnp.sum(jnp.square(leaf)) for leaf in jax.tree.leaves(plain_grads["params"][module])))
+        hard = float(sum(jnp.sum(jnp.square(leaf)) for leaf in jax.tree.leaves(hard_grads["params"][module])))
+        assert (plain > 0) == (hard > 0), module
+    with pytest.raises(ValueError, match="nce_hard_negatives must be one of"):
+        config_for("tart", nce_hard_negatives="shuffled")
+    with pytest.raises(ValueError, match="needs history_len >= 2"):
+        config_for("tart", nce_hard_negatives="reversed", history_len=1)
+
+
 def test_warmup_fits_only_the_representation():
     env, params = maze.make("easy")
     config = config_for("tart", **{**SMALL, "updates_per_chunk": 1, "warmup_updates": 1})
