@@ -24,6 +24,10 @@ is a permutation, so at the optimum d1 is uniform: a step-2 a_c that ignores the
 
 `make_two_step_probe(show_context=True)` keeps c visible at step 2 (a Markov observation; see its docstring).
 
+`MemoryProbe`: like the two-step probe with one more step in between and d1 never shown: step 1 shows c, steps
+2 and 3 show only the time, step 3 pays v(c, d1) * closeness(a_c, h_{d1}). Optimal return 1.0; without a memory
+of step 1 (H-PPO, tart-no-rep) at most 1/3 (`make_memory_probe`).
+
 `make_masked_bandit`: option 2 is masked in context 2; a masked choice is executed as NoOp (as in the maze)
 and counted in info["invalid_options"]. target_option[2] = 1, so a masked choice never pays (decoy_value 0).
 """
@@ -66,6 +70,8 @@ class ProbeParams:
     horizon: int = 1  # steps before truncation (the bandit terminates at step 1, the two-step probe at 2)
     # keep c visible after step 1 (TwoStepProbe's Markov variant, for learners that bootstrap one step)
     show_context: bool = struct.field(pytree_node=False, default=False)
+    # show the step-1 option in later observations (False: MemoryProbe, where only a memory holds it)
+    show_previous: bool = struct.field(pytree_node=False, default=True)
 
 
 @struct.dataclass
@@ -126,7 +132,7 @@ class ProbeEnv(Environment):
     def _observe(self, state: ProbeState, params: ProbeParams) -> dict:
         """The vector of `VECTOR_FEATURES`; the local grid repeats its one-hots as rows 0-2 of each channel."""
         context = jax.nn.one_hot(state.context, NUM_CONTEXTS) * ((state.time == 0) | params.show_context)
-        previous = jax.nn.one_hot(state.previous_option, NUM_OPTIONS)  # -1: all zeros
+        previous = jax.nn.one_hot(state.previous_option, NUM_OPTIONS) * params.show_previous  # -1: all zeros
         rows = jnp.zeros((2, self.obs_size), jnp.float32).at[:, :NUM_OPTIONS].set(jnp.stack([context, previous]))
         return {
             "local": jnp.broadcast_to(rows[:, :, None], (2, self.obs_size, self.obs_size)).astype(jnp.float32),
@@ -188,8 +194,21 @@ class TwoStepProbe(ProbeEnv):
         return self._finish(state, reward, second, invalid, previous, params)  # no mask at step 2
 
 
-def make_params(horizon: int, decoy_value: float = 0.0, masked: bool = False, show_context: bool = False
-                ) -> ProbeParams:  # fmt: skip
+class MemoryProbe(ProbeEnv):
+    """Three-step episodes: step 1 shows c and its option d1 sets the step-3 heading; steps 2 and 3 show nothing
+    but the time, and step 3 pays v(c, d1) * closeness(a_c, h_{d1}) (module docstring)."""
+
+    def step_env(self, key: jax.Array, state: ProbeState, action, params: ProbeParams):
+        option, heading, invalid = self._execute(state, action, params)
+        last = state.time >= 2
+        first_option = jnp.maximum(state.previous_option, 0)
+        reward = jnp.where(last, self.reward(state.context, first_option, heading, params), 0.0)
+        previous = jnp.where(state.time == 0, option, state.previous_option)
+        return self._finish(state, reward, last, invalid, previous, params)
+
+
+def make_params(horizon: int, decoy_value: float = 0.0, masked: bool = False, show_context: bool = False,
+                show_previous: bool = True) -> ProbeParams:  # fmt: skip
     """The default targets; `masked` makes option 2 unavailable in context 2; `show_context` keeps c visible."""
     if horizon < 1:
         raise ValueError(f"horizon must be >= 1, got {horizon}")
@@ -203,6 +222,7 @@ def make_params(horizon: int, decoy_value: float = 0.0, masked: bool = False, sh
         decoy_value=decoy_value,
         horizon=horizon,
         show_context=show_context,
+        show_previous=show_previous,
     )
 
 
@@ -226,6 +246,14 @@ def make_two_step_probe(decoy_value: float = 0.0, horizon: int = 2, show_context
     the whole episode (PPO's GAE) can. The step-2 a_c must still depend on the step-1 a_d in both variants.
     """
     return TwoStepProbe(), make_params(horizon, decoy_value, show_context=show_context)
+
+
+def make_memory_probe() -> tuple[MemoryProbe, ProbeParams]:
+    """(env, params) of the memory probe: the step-3 a_c must match the option taken two steps before, which no
+    observation of steps 2 and 3 shows. A policy without memory of step 1 returns at most 1/3 (decoy 0: only the
+    context's target pays, and without c or d1 at step 3 it can match one of the three at best); TART's context
+    h_3 = H([z_1, z_2, z_3], u_d) with K >= 3 still sees step 1."""
+    return MemoryProbe(), make_params(3, show_previous=False)
 
 
 # --------------------------------------------------------------------------------------------------- box bandit

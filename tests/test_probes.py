@@ -201,3 +201,33 @@ def test_masked_option_is_executed_as_noop_and_never_rewarded():
     out = rollout(env, params, random_policy, jax.random.key(6), num_steps=10)
     masked = out["info"]["invalid_options"] > 0  # every step ends a bandit episode
     assert 0 < float(masked.mean()) < 1 and float(jnp.max(jnp.where(masked, out["reward"], 0.0))) == 0.0
+
+
+def test_memory_probe_pays_only_a_memory_of_the_first_option():
+    """Optimal play (the context's target at step 1, its heading at step 3) returns 1 in every context, steps 2
+    and 3 show nothing of c or d1, and the best memoryless step-3 heading (one fixed h_d) returns 1/3."""
+    env, params = probes.make_memory_probe()
+    step = jax.jit(env.step_env)
+
+    def play(context, first_option, last_heading):
+        _, state = env.reset(jax.random.key(0), params)
+        state = state.replace(context=jnp.int32(context))
+        total, observations = 0.0, []
+        for option, heading in ((first_option, (0.0, 0.0)), (0, (0.0, 0.0)), (0, last_heading)):
+            obs, state, reward, terminated, _, _ = step(
+                jax.random.key(1), state, (jnp.int32(option), jnp.array(heading)), params
+            )
+            total += float(reward)
+            observations.append(np.asarray(obs["vector"][:-1]))
+        assert bool(terminated)
+        return total, observations
+
+    headings = np.asarray(params.target_heading)
+    targets = np.asarray(params.target_option)
+    for context in range(3):
+        total, observations = play(context, targets[context], tuple(headings[targets[context]]))
+        assert total == pytest.approx(1.0)
+        assert all((o == 0).all() for o in observations)  # no trace of c or d1 after step 1
+    # memoryless at step 3: one heading for every context; the best step-1 choice then pays in one context only
+    best = max(np.mean([play(c, d, tuple(headings[d]))[0] for c in range(3)]) for d in range(3))
+    assert best == pytest.approx(1 / 3, abs=1e-6)
