@@ -16,7 +16,8 @@ values win over both (`--algo tart --train.use-nce False` is TART w/o L_NCE).
 
 Outputs in `<out_dir>/<name>/`: config.json, curves.npz/csv (per seed per update), eval.npz/csv (the
 validation evaluations), final_metrics.npz/csv (per-seed test metrics of the best checkpoints),
-summary.json (mean, std, IQM, 95 % bootstrap CI across seeds), learning_curve.png, heatmap.png and
+summary.json (mean, std, IQM, 95 % bootstrap CI across seeds), learning_curve.png, heatmap.png,
+blockage.png (Hard: a test episode whose Penetration resolved a blockage, when one did) and
 checkpoints/ (orbax, at every validation evaluation).
 """
 
@@ -32,6 +33,7 @@ import numpy as np
 
 import envs_jax.maze as maze
 from envs_jax.maze import render
+from envs_jax.maze.types import BOOST, PENETRATION
 from experiments import checkpointing, config_layers, outputs, seeds
 from experiments.maze_config import (
     PRESETS,
@@ -78,12 +80,14 @@ def build_trainer(config: ExperimentConfig, make_train: Callable = ppo.make_trai
         )
 
         def make_evaluate(split):
-            return offpolicy.make_evaluate(algorithm, env, split_params[split], config.eval_episodes)
+            return offpolicy.make_evaluate(algorithm, env, split_params[split], config.eval_episodes, split == "test")
     else:
         init, update_chunk = make_train(config.train, env, train_params)
 
-        def make_evaluate(split):
-            return evaluation.make_evaluate(config.train, env, split_params[split], config.eval_episodes)
+        def make_evaluate(split):  # the test episodes' paths, for the blockage picture
+            return evaluation.make_evaluate(
+                config.train, env, split_params[split], config.eval_episodes, record_paths=split == "test"
+            )
 
     evaluate = {split: mesh.map(make_evaluate(split), num_args=2) for split in ("val", "test")}
     template = jax.eval_shape(jax.vmap(init), seeds.seed_keys(config, 0))
@@ -187,8 +191,33 @@ def write_final_outputs(
         title=f"{config.name}: visits on test layout {layout} ({config.seeds} seeds x {config.eval_episodes} episodes, "
         "best checkpoints)",
     )
+    blockage = render_resolved_blockage(run_dir / "blockage.png", config, result, walls)
+    print(f"wrote {blockage}: a Penetration that resolved a blockage" if blockage else
+          "no test episode resolved a blockage by Penetration: no blockage.png")  # fmt: skip
     split = f"test layouts ({config.eval_episodes} episodes per seed)"
     return outputs.write_summary(run_dir, config, progress, statistics, began, split, difficulty=config.difficulty)
+
+
+def render_resolved_blockage(path_to_png: Path, config: ExperimentConfig, result: dict, walls: np.ndarray):
+    """Fig. 5b: the first test episode (seed-major order) in which a Penetration begun after a background agent
+    blocked the agent for `BLOCKAGE_STEPS` steps ended closer to the goal (info "resolved_blockages"), drawn with
+    the background agents' tracks; returns the written path, or None when no episode has one (Medium: none can)."""
+    resolved = np.asarray(result["episode"]["resolved_blockages"])  # (S, B)
+    if not resolved.any():
+        return None
+    seed, env_index = (int(i) for i in np.argwhere(resolved > 0)[0])
+    paths = jax.tree.map(lambda x: np.asarray(x[seed]), result["paths"])
+    length = int(result["episode"]["episode_length"][seed, env_index])
+    used = paths["options_used"][: length + 1, env_index]  # (L + 1, 2)
+    activated = np.diff(used, axis=0)
+    options = np.where(activated[:, 0] > 0, PENETRATION, np.where(activated[:, 1] > 0, BOOST, 0))
+    agent = paths["agent"][: length + 1, env_index]
+    layout = int(paths["layout"][env_index])
+    return render.render_episode(
+        walls[layout], agent, paths["goal"][env_index], agent[0], options,
+        background=paths["background"][: length + 1, env_index], path_to_png=path_to_png,
+        title=f"{config.name}: seed {config.seed + seed}, test layout {layout}: a blockage resolved by Penetration",
+    )  # fmt: skip
 
 
 def parse_args(argv: list[str] | None = None) -> ExperimentConfig:

@@ -21,11 +21,13 @@ from tart_jax import ppo, tart
 from tart_jax.config import TrainConfig
 
 
-def make_evaluate(config: TrainConfig, env, env_params, num_envs: int, deterministic: bool = True):
+def make_evaluate(config: TrainConfig, env, env_params, num_envs: int, deterministic: bool = True,
+                  record_paths: bool = False):  # fmt: skip
     """evaluate(params, key) -> {"episode": {metric: (num_envs,)}, "code_counts": (M,), "option_counts": (A,),
-    "visits": (L, H, W) int32 (maze only)}; see the module docstring."""
+    "visits": (L, H, W) int32 (maze only), "paths" (with record_paths)}; see `make_policy_evaluate`."""
     policy, carry = tart_policy(config, env, num_envs, deterministic)
-    return make_policy_evaluate(policy, carry, env, env_params, num_envs, config.num_codes if config.use_vq else 0)
+    num_codes = config.num_codes if config.use_vq else 0
+    return make_policy_evaluate(policy, carry, env, env_params, num_envs, num_codes, record_paths)
 
 
 def tart_policy(config: TrainConfig, env, num_envs: int, deterministic: bool = True):
@@ -48,19 +50,24 @@ def tart_memory(config: TrainConfig, num_envs: int):
     return z_past, tart.initial_torso_state(config, num_envs)
 
 
-def make_policy_evaluate(policy, policy_carry, env, env_params, num_envs: int, num_codes: int = 0):
+def make_policy_evaluate(policy, policy_carry, env, env_params, num_envs: int, num_codes: int = 0,
+                         record_paths: bool = False):  # fmt: skip
     """The evaluation protocol for any policy: evaluate(params, key) -> the dict of `make_evaluate`.
 
     policy(params, obs (B, ...), carry, episode_start (B,) bool, key) -> (option (B,), a_c (B, C),
     code_index (B,) or None, carry): `carry` is the policy's own memory across steps (TART: the last K - 1
     states; stateless policies pass through whatever `policy_carry` holds). Code counts are kept when
-    num_codes > 0.
+    num_codes > 0. With `record_paths` (maze envs: agent_pos, background_pos, options_used, goal) the result
+    also holds "paths": {"agent": (T + 1, B, 2) cells, "background": (T + 1, B, N, 2), "options_used":
+    (T + 1, B, 2) activations so far, "goal": (B, 2), "layout": (B,)}, index 0 before the first step; rows
+    after an env's episode ended repeat its last state (the env auto-resets, the picture must not).
     """
     if num_envs < 1:
         raise ValueError(f"num_envs must be >= 1, got {num_envs}")
     horizon = int(env_params.horizon)
     reset = jax.vmap(env.reset, (0, None))
     step = jax.vmap(env.step, (0, 0, 0, None))
+    step_env = jax.vmap(env.step_env, (0, 0, 0, None))
 
     def evaluate(params, key: jax.Array) -> dict:
         reset_key, key = jax.random.split(key)
@@ -74,7 +81,7 @@ def make_policy_evaluate(policy, policy_carry, env, env_params, num_envs: int, n
         has_cells = hasattr(env_state, "agent_pos") and hasattr(env_state, "layout")
 
         def body(carry, step_key):
-            obs, env_state, memory, episode_start, finished, recorded, counts = carry
+            obs, env_state, memory, episode_start, finished, recorded, counts = carry[:7]
             act_key, env_key = jax.random.split(step_key)
             option, continuous, code, memory = policy(params, obs, memory, episode_start, act_key)
             active = ~finished
@@ -89,12 +96,23 @@ def make_policy_evaluate(policy, policy_carry, env, env_params, num_envs: int, n
             if has_cells:
                 pos, seen = env_state.agent_pos, active.astype(jnp.int32)
                 counts["visits"] = counts["visits"].at[env_state.layout, pos[:, 0], pos[:, 1]].add(seen)
-            obs, env_state, _, terminated, truncated, info = step(
-                jax.random.split(env_key, num_envs), env_state, (option, continuous), env_params
-            )
+            env_keys = jax.random.split(env_key, num_envs)
+            if record_paths:
+                # without the auto-reset, so the terminal cells stay in the state; step_env gets the key env.step
+                # would pass it, so every recorded metric equals the unrecorded evaluation's
+                step_keys = jax.vmap(lambda k: jax.random.split(k)[0])(env_keys)
+                obs, env_state, _, terminated, truncated, info = step_env(step_keys, env_state, (option, continuous),
+                                                                          env_params)  # fmt: skip
+            else:
+                obs, env_state, _, terminated, truncated, info = step(env_keys, env_state, (option, continuous),
+                                                                      env_params)  # fmt: skip
             done = terminated | truncated
             first_end = done & active
             recorded = {name: jnp.where(first_end, info[name], recorded[name]) for name in metric_names}
+            if record_paths:  # an env's frame stays frozen once its episode is over
+                frame = jax.tree.map(lambda new, old: jnp.where(_rows(active, new), new, old), path_frame(env_state),
+                                     carry[-1])  # fmt: skip
+                return (obs, env_state, memory, done, finished | done, recorded, counts, frame), frame
             return (obs, env_state, memory, done, finished | done, recorded, counts), None
 
         recorded = {name: jnp.zeros(num_envs, info_shape[name].dtype) for name in metric_names}
@@ -104,11 +122,31 @@ def make_policy_evaluate(policy, policy_carry, env, env_params, num_envs: int, n
         if has_cells:
             counts["visits"] = jnp.zeros(env_params.walls.shape, jnp.int32)
         carry = (obs, env_state, policy_carry, jnp.ones(num_envs, bool), jnp.zeros(num_envs, bool), recorded, counts)
-        carry, _ = jax.lax.scan(body, carry, jax.random.split(key, horizon))
-        _, _, _, _, finished, recorded, counts = carry
-        return {"episode": recorded, "finished": finished, **counts}
+        if record_paths:
+            carry = (*carry, path_frame(env_state))
+        carry, frames = jax.lax.scan(body, carry, jax.random.split(key, horizon))
+        finished, recorded, counts = carry[4:7]
+        result = {"episode": recorded, "finished": finished, **counts}
+        if record_paths:
+            first = path_frame(env_state)
+            paths = jax.tree.map(lambda x0, xs: jnp.concatenate([x0[None], xs]), first, frames)
+            result["paths"] = {"agent": paths["agent"], "background": paths["background"],
+                               "options_used": paths["options_used"], "goal": env_state.goal,
+                               "layout": env_state.layout}  # fmt: skip
+        return result
 
     return evaluate
+
+
+def path_frame(env_state) -> dict:
+    """The cells `make_policy_evaluate(record_paths=True)` keeps of each step (maze states)."""
+    return {"agent": env_state.agent_pos, "background": env_state.background_pos,
+            "options_used": env_state.options_used}  # fmt: skip
+
+
+def _rows(mask: jax.Array, x: jax.Array) -> jax.Array:
+    """(B,) mask broadcast against x (B, ...)."""
+    return mask.reshape(mask.shape + (1,) * (x.ndim - 1))
 
 
 # Metrics that are a ratio of two episode metrics' sums, added to a summary where the env reports both: the

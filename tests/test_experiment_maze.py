@@ -13,10 +13,12 @@ import subprocess
 import sys
 from pathlib import Path
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
+import envs_jax.maze as maze
 import experiments
 from experiments import checkpointing, reporting
 from experiments import maze as experiment
@@ -273,3 +275,62 @@ def test_summaries_average_the_ratio_metrics_over_their_denominators():
     assert np.isclose(summary["optimality_ratio"], 2.0)  # over the 3 successes, not the 4 episodes
     assert np.isclose(summary["penetration_timing"], 0.5)  # 2 of 4 activations paid
     assert np.isnan(summary["boost_timing"]) and "blockage_resolution" not in summary
+
+
+def random_policy(params, obs, carry, episode_start, key):
+    """Uniform options (masked ones run as NoOp) and headings: every layer of a recorded path gets used."""
+    option_key, heading_key = jax.random.split(key)
+    num_envs = obs["vector"].shape[0]
+    option = jax.random.randint(option_key, (num_envs,), 0, 3)
+    return option, jax.random.uniform(heading_key, (num_envs, 2), minval=-1.0, maxval=1.0), None, carry
+
+
+@pytest.mark.timeout(300)
+def test_recorded_paths_keep_the_metrics_and_end_where_each_episode_ended():
+    """record_paths steps without the auto-reset but with env.step's keys: every metric equals the unrecorded
+    evaluation's; the activations of each path add up to the episode's option counts, a success ends on the
+    goal, and the frames after the episode's end stay put. Medium: one background-free compile is cheaper than
+    Hard's, and the recording does not depend on the agents (their frames are the same `where`)."""
+    env, params = maze.make("medium", split="test")
+    plain, recorded = (
+        jax.jit(evaluation.make_policy_evaluate(random_policy, (), env, params, 32, record_paths=record))(
+            None, jax.random.key(3)
+        )
+        for record in (False, True)
+    )
+    for name, values in plain["episode"].items():
+        np.testing.assert_array_equal(np.asarray(values), np.asarray(recorded["episode"][name]), err_msg=name)
+    np.testing.assert_array_equal(plain["visits"], recorded["visits"])
+    episode, paths = jax.tree.map(np.asarray, (recorded["episode"], recorded["paths"]))
+    assert paths["agent"].shape == (int(params.horizon) + 1, 32, 2)
+    assert paths["background"].shape == (int(params.horizon) + 1, 32, env.num_background_agents, 2)
+    assert (np.abs(np.diff(paths["agent"], axis=0)).sum(-1) > 0).any()
+    for index in range(32):
+        length = int(episode["episode_length"][index])
+        used = paths["options_used"][:, index]
+        assert used[length].tolist() == [episode["penetrations_used"][index], episode["boosts_used"][index]]
+        assert (paths["agent"][length:, index] == paths["agent"][length, index]).all()
+        if episode["success"][index]:
+            assert paths["agent"][length, index].tolist() == paths["goal"][index].tolist()
+    assert episode["penetrations_used"].sum() > 0 and episode["success"].sum() > 0
+
+
+@pytest.mark.timeout(60)
+def test_the_blockage_picture_draws_the_first_resolved_episode_or_nothing(tmp_path):
+    walls = np.zeros((2, 6, 6), bool)
+    walls[1, 2, 1:5] = True
+    agent = np.zeros((2, 5, 3, 2), np.int32)  # (seeds, T + 1, envs, 2), as the seed-sharded evaluation returns
+    agent[1, :, 2] = [[1, 1], [1, 2], [2, 2], [3, 2], [3, 3]]  # through the wall row 2 at step 2
+    result = {
+        "episode": {"resolved_blockages": np.zeros((2, 3), np.int32), "episode_length": np.full((2, 3), 4)},
+        "paths": {"agent": agent, "background": np.zeros((2, 5, 3, 1, 2), np.int32),
+                  "options_used": np.zeros((2, 5, 3, 2), np.int32), "goal": np.full((2, 3, 2), 3),
+                  "layout": np.ones((2, 3), np.int32)},
+    }  # fmt: skip
+    config = experiment.resolve(experiment.preset_config("tiny", difficulty="hard", name="picture"))
+    assert experiment.render_resolved_blockage(tmp_path / "none.png", config, result, walls) is None
+    assert not (tmp_path / "none.png").exists()
+    result["episode"]["resolved_blockages"][1, 2] = 1
+    result["paths"]["options_used"][1, 2:, 2, 0] = 1  # a Penetration at step 2
+    written = experiment.render_resolved_blockage(tmp_path / "blockage.png", config, result, walls)
+    assert written == tmp_path / "blockage.png" and written.stat().st_size > 0

@@ -201,3 +201,36 @@ def test_masked_option_is_executed_as_noop_and_never_rewarded():
     out = rollout(env, params, random_policy, jax.random.key(6), num_steps=10)
     masked = out["info"]["invalid_options"] > 0  # every step ends a bandit episode
     assert 0 < float(masked.mean()) < 1 and float(jnp.max(jnp.where(masked, out["reward"], 0.0))) == 0.0
+
+
+def test_memory_probe_pays_only_a_memory_of_the_first_option():
+    """Optimal play (the context's target at step 1, its heading at step 3) returns 1 in every context, the steps
+    after the first show nothing of c or d1, the episode ends after the 2 unpaid tail steps, and a memoryless
+    step-3 heading (one h_d for every context) succeeds in exactly one context: 1/3."""
+    env, params = probes.make_memory_probe()
+    step = jax.jit(env.step_env)
+    assert params.horizon == 5
+
+    def play(context, first_option, paid_heading):
+        _, state = env.reset(jax.random.key(0), params)
+        state = state.replace(context=jnp.int32(context))
+        total, observations, ends = 0.0, [], []
+        for t in range(5):
+            action = (jnp.int32(first_option if t == 0 else 0), jnp.array(paid_heading if t == 2 else (0.0, 0.0)))
+            obs, state, reward, terminated, truncated, info = step(jax.random.key(1), state, action, params)
+            total += float(reward)
+            observations.append(np.asarray(obs["vector"][:-1]))
+            ends.append(bool(terminated) or bool(truncated))
+        assert ends == [False] * 4 + [True] and bool(terminated)
+        return total, bool(info["success"]), observations
+
+    headings = np.asarray(params.target_heading)
+    targets = np.asarray(params.target_option)
+    for context in range(3):
+        total, success, observations = play(context, targets[context], tuple(headings[targets[context]]))
+        assert total == pytest.approx(1.0) and success
+        assert all((o == 0).all() for o in observations)  # no trace of c or d1 after step 1
+    # memoryless at step 3: one heading for every context, with the step-1 options still optimal
+    for d in range(3):
+        successes = [play(c, targets[c], tuple(headings[d]))[1] for c in range(3)]
+        assert sum(successes) == 1

@@ -7,10 +7,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from train_helpers import LEARNING_PASSES, LEARNING_SEEDS, passing, rollout_batch, train, train_seeds
+from train_helpers import LEARNING_PASSES, LEARNING_SEEDS, passing, rollout_batch, seed_mesh, train, train_seeds
 
 import envs_jax.maze as maze
 from envs_jax import probes
+from tart_jax import evaluate as evaluation
 from tart_jax import ppo, segments, tart
 from tart_jax.config import config_for
 
@@ -50,6 +51,57 @@ def test_solves_the_two_step_probe_whose_a_c_depends_on_the_earlier_a_d(algo):
     _, metrics = train_seeds(env, params, config, LEARNING_SEEDS, chunks=3)
     count, message = passing(metrics["episode_return"][:, -5:].mean(1), 0.8)
     assert count >= LEARNING_PASSES, message
+
+
+MEMORY_SEEDS = (0, 1, 2, 3)
+
+
+def memory_probe_results(algo: str) -> tuple[np.ndarray, np.ndarray]:
+    """(greedy success, greedy return) per seed on `probes.make_memory_probe()` after 100 updates (61,440 env
+    steps per seed) with K = 3."""
+    env, params = probes.make_memory_probe()
+    # 64 codes: the step-3 contexts of the three c's must land on different codes while the contexts of every
+    # other (step, c, a_d) take codes too; with the default 16 TART's return stayed at 0.27-0.53 (2 seeds)
+    extra = {"num_codes": 64} if algo == "tart" else {}
+    config = config_for(algo, num_envs=64, rollout_steps=24, updates_per_chunk=10, learning_rate=1e-3,
+                        history_len=3, **extra)  # fmt: skip
+    final, _ = train_seeds(env, params, config, MEMORY_SEEDS, chunks=10)
+    mesh = seed_mesh(MEMORY_SEEDS)
+    evaluate = mesh.map(evaluation.make_evaluate(config, env, params, 300), num_args=2)
+    keys = mesh.pad(np.stack([np.asarray(jax.random.PRNGKey(99))] * len(MEMORY_SEEDS)))
+    episode = mesh.unpad(evaluate(mesh.pad(final.params), keys))["episode"]
+    return np.asarray(episode["success"]).mean(axis=1), np.asarray(episode["episode_return"]).mean(axis=1)
+
+
+def memoryless_return_bound() -> float:
+    """The best return of one step-3 heading for all three contexts (step-1 options optimal), over a 0.01 grid:
+    0.781 at the headings' centroid, where no context succeeds."""
+    _, params = probes.make_memory_probe()
+    grid = np.stack(np.meshgrid(np.linspace(-1, 1, 201), np.linspace(-1, 1, 201)), -1).reshape(-1, 2)
+    headings = np.asarray(params.target_heading)[np.asarray(params.target_option)]  # (3 contexts, 2)
+    distance = np.sum((grid[:, None] - headings[None]) ** 2, axis=-1)
+    return float(np.max(np.mean(np.maximum(0.0, 1.0 - distance / params.heading_tolerance), axis=1)))
+
+
+@pytest.mark.slow  # 4 algorithms' worth of training: 250-490 s on 2 cores
+@pytest.mark.timeout(1500)
+def test_only_tart_remembers_the_option_taken_two_steps_before():
+    """The step-3 a_c must head for the option of step 1, which no later observation shows (probes.py). A greedy
+    policy without memory plays one step-3 heading whatever c was: success <= 1/3 and return <= 0.781 (the
+    headings' centroid, `memoryless_return_bound`). TART's context over the last K = 3 states still holds step
+    1. Greedy success per seed (300 episodes), seeds 0-3 one per host device, 2-core AMD EPYC: tart 1.00 0.32
+    1.00 0.32 (seeds 1 and 3 succeed in one context); hppo and tart-no-rep success 0 0 0 0, return 0.780-0.782
+    (they settle at the centroid)."""
+    bound = memoryless_return_bound()
+    assert bound == pytest.approx(0.78125, abs=1e-3)
+    success, returns = memory_probe_results("tart")
+    count, message = passing(success, 0.9)
+    assert count >= 2, message
+    assert returns.max() > bound + 0.15, returns
+    for algo in ("hppo", "tart-no-rep"):
+        success, returns = memory_probe_results(algo)
+        print(algo, "success", success.round(3), "return", returns.round(3))
+        assert success.max() <= 1 / 3 + 1e-6 and returns.max() <= bound + 0.01, (algo, success, returns)
 
 
 @pytest.mark.parametrize("algo", ["tart", "hppo"])
@@ -114,6 +166,34 @@ def test_gradient_routing_of_the_fused_loss(easy_rollouts):
     # the fused loss's gradient is the sum of the three
     fused = grads(("rl", "nce", "vq"))
     chex.assert_trees_all_close(fused, jax.tree.map(lambda a, b, c: a + b + c, rl, nce, vq), atol=1e-5)
+
+
+def test_reversed_hard_negatives_enter_l_nce_and_keep_its_gradient_routing(easy_rollouts):
+    """nce_hard_negatives='reversed' adds each anchor's own future in reverse order as a negative: L_NCE grows
+    (a larger denominator, same numerator) and its gradient still reaches exactly the modules of plain L_NCE."""
+    import dataclasses  # noqa: PLC0415
+
+    config, parts, runner, data = easy_rollouts
+    batch = jax.tree.map(lambda x: x[:, : config.envs_per_minibatch], data)
+    hard_config = dataclasses.replace(config, nce_hard_negatives="reversed").validate()
+
+    def nce(config):
+        loss_fn = ppo.make_loss_fn(config, parts.agent.clone(config=config), ("nce",))
+        value = lambda p: loss_fn(p, batch, jnp.float32(1.0), jax.random.PRNGKey(0))  # noqa: E731
+        (loss, (metrics, *_)), grads = jax.value_and_grad(value, has_aux=True)(runner.params)
+        return float(metrics["loss_nce"]), grads
+
+    plain_loss, plain_grads = nce(config)
+    hard_loss, hard_grads = nce(hard_config)
+    assert hard_loss > plain_loss
+    for module in plain_grads["params"]:
+        plain = float(sum(jnp.sum(jnp.square(leaf)) for leaf in jax.tree.leaves(plain_grads["params"][module])))
+        hard = float(sum(jnp.sum(jnp.square(leaf)) for leaf in jax.tree.leaves(hard_grads["params"][module])))
+        assert (plain > 0) == (hard > 0), module
+    with pytest.raises(ValueError, match="nce_hard_negatives must be one of"):
+        config_for("tart", nce_hard_negatives="shuffled")
+    with pytest.raises(ValueError, match="needs history_len >= 2"):
+        config_for("tart", nce_hard_negatives="reversed", history_len=1)
 
 
 def test_warmup_fits_only_the_representation():

@@ -199,11 +199,12 @@ def to_env_box(spec: EnvSpec, continuous: jax.Array) -> jax.Array:
     return center + jnp.asarray(spec.continuous_half_width, continuous.dtype) * continuous
 
 
-def make_evaluate(algorithm: Algorithm, env, env_params, num_envs: int):
+def make_evaluate(algorithm: Algorithm, env, env_params, num_envs: int, record_paths: bool = False):
     """The shared evaluation protocol (`tart_jax.evaluate`) with the algorithm's greedy policy:
-    evaluate(agent_state, key) -> {"episode": {metric: (num_envs,)}, "option_counts", "visits" (maze)}."""
+    evaluate(agent_state, key) -> {"episode": {metric: (num_envs,)}, "option_counts", "visits" (maze), "paths"
+    (with record_paths)}."""
     policy, memory = greedy_policy(algorithm, env, num_envs)
-    return evaluation.make_policy_evaluate(policy, memory, env, env_params, num_envs)
+    return evaluation.make_policy_evaluate(policy, memory, env, env_params, num_envs, record_paths=record_paths)
 
 
 def greedy_policy(algorithm: Algorithm, env, num_envs: int):
