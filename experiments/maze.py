@@ -33,7 +33,6 @@ import numpy as np
 
 import envs_jax.maze as maze
 from envs_jax.maze import render
-from envs_jax.maze.types import BOOST, PENETRATION
 from experiments import checkpointing, config_layers, outputs, seeds
 from experiments.maze_config import (
     PRESETS,
@@ -73,6 +72,10 @@ def build_trainer(config: ExperimentConfig, make_train: Callable = ppo.make_trai
     env, train_params = maze.make(config.difficulty, split="train")
     mesh = seeds.SeedMesh(config.seeds, config.num_devices)
     split_params = {split: maze.make(config.difficulty, split=split)[1] for split in ("val", "test")}
+
+    def record(split):  # the test episodes' paths, for the blockage picture: only where agents can block
+        return split == "test" and env.num_background_agents > 0
+
     if config.algo in baselines.OFF_POLICY_ALGORITHMS:
         algorithm = baselines.make_algorithm(config.algo, config.train, config.offpolicy, env)
         init, update_chunk = offpolicy.make_train(
@@ -80,13 +83,13 @@ def build_trainer(config: ExperimentConfig, make_train: Callable = ppo.make_trai
         )
 
         def make_evaluate(split):
-            return offpolicy.make_evaluate(algorithm, env, split_params[split], config.eval_episodes, split == "test")
+            return offpolicy.make_evaluate(algorithm, env, split_params[split], config.eval_episodes, record(split))
     else:
         init, update_chunk = make_train(config.train, env, train_params)
 
-        def make_evaluate(split):  # the test episodes' paths, for the blockage picture
+        def make_evaluate(split):
             return evaluation.make_evaluate(
-                config.train, env, split_params[split], config.eval_episodes, record_paths=split == "test"
+                config.train, env, split_params[split], config.eval_episodes, record_paths=record(split)
             )
 
     evaluate = {split: mesh.map(make_evaluate(split), num_args=2) for split in ("val", "test")}
@@ -201,16 +204,15 @@ def write_final_outputs(
 def render_resolved_blockage(path_to_png: Path, config: ExperimentConfig, result: dict, walls: np.ndarray):
     """Fig. 5b: the first test episode (seed-major order) in which a Penetration begun after a background agent
     blocked the agent for `BLOCKAGE_STEPS` steps ended closer to the goal (info "resolved_blockages"), drawn with
-    the background agents' tracks; returns the written path, or None when no episode has one (Medium: none can)."""
+    the background agents' tracks; returns the written path, or None when no episode has one (Medium: none
+    can, and its paths are not recorded)."""
     resolved = np.asarray(result["episode"]["resolved_blockages"])  # (S, B)
     if not resolved.any():
         return None
     seed, env_index = (int(i) for i in np.argwhere(resolved > 0)[0])
     paths = jax.tree.map(lambda x: np.asarray(x[seed]), result["paths"])
     length = int(result["episode"]["episode_length"][seed, env_index])
-    used = paths["options_used"][: length + 1, env_index]  # (L + 1, 2)
-    activated = np.diff(used, axis=0)
-    options = np.where(activated[:, 0] > 0, PENETRATION, np.where(activated[:, 1] > 0, BOOST, 0))
+    options = render.executed_options(paths["options_used"][: length + 1, env_index])
     agent = paths["agent"][: length + 1, env_index]
     layout = int(paths["layout"][env_index])
     return render.render_episode(

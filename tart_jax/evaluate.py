@@ -122,17 +122,15 @@ def make_policy_evaluate(policy, policy_carry, env, env_params, num_envs: int, n
         if has_cells:
             counts["visits"] = jnp.zeros(env_params.walls.shape, jnp.int32)
         carry = (obs, env_state, policy_carry, jnp.ones(num_envs, bool), jnp.zeros(num_envs, bool), recorded, counts)
+        first_frame = path_frame(env_state) if record_paths else None
         if record_paths:
-            carry = (*carry, path_frame(env_state))
+            carry = (*carry, first_frame)
         carry, frames = jax.lax.scan(body, carry, jax.random.split(key, horizon))
         finished, recorded, counts = carry[4:7]
         result = {"episode": recorded, "finished": finished, **counts}
         if record_paths:
-            first = path_frame(env_state)
-            paths = jax.tree.map(lambda x0, xs: jnp.concatenate([x0[None], xs]), first, frames)
-            result["paths"] = {"agent": paths["agent"], "background": paths["background"],
-                               "options_used": paths["options_used"], "goal": env_state.goal,
-                               "layout": env_state.layout}  # fmt: skip
+            paths = jax.tree.map(lambda x0, xs: jnp.concatenate([x0[None], xs]), first_frame, frames)
+            result["paths"] = {**paths, "goal": env_state.goal, "layout": env_state.layout}
         return result
 
     return evaluate

@@ -20,7 +20,7 @@ from matplotlib.collections import LineCollection
 from matplotlib.colors import LinearSegmentedColormap, ListedColormap, Normalize
 from matplotlib.figure import Figure
 
-from envs_jax.maze.types import BOOST, PENETRATION, EnvParams, EnvState
+from envs_jax.maze.types import BOOST, NOOP, PENETRATION, EnvParams, EnvState
 
 # policy(key, obs, state) -> (a_d int32[], a_c float32[2]) for one unbatched env.
 Policy = Callable[[jax.Array, dict, EnvState], tuple[jax.Array, jax.Array]]
@@ -211,17 +211,14 @@ def record_episode(env, params: EnvParams, policy: Policy, key: jax.Array, max_s
     key, reset_key = jax.random.split(key)
     obs, state = jax.jit(type(env).reset, static_argnums=0)(env, reset_key, params)
     positions, backgrounds = [np.asarray(state.agent_pos)], [np.asarray(state.background_pos)]
-    executed, requested, waypoints, rewards = [], [], [], []
+    used, requested, waypoints, rewards = [np.asarray(state.options_used)], [], [], []
     info, terminated, truncated = {}, False, False
     for _ in range(max_steps):
         key, policy_key, step_key = jax.random.split(key, 3)
         option, heading = policy(policy_key, obs, state)
         waypoints.append(np.asarray(state.waypoints[0]))
-        used_before = np.asarray(state.options_used)
         obs, state, reward, terminated, truncated, info = step(step_key, state, (option, heading), params)
-        # a masked request runs as NoOp, so read what ran off the activation counters
-        activated = np.asarray(state.options_used) - used_before
-        executed.append(PENETRATION if activated[0] else BOOST if activated[1] else 0)
+        used.append(np.asarray(state.options_used))
         requested.append(int(option))
         rewards.append(float(reward))
         positions.append(np.asarray(state.agent_pos))
@@ -230,7 +227,7 @@ def record_episode(env, params: EnvParams, policy: Policy, key: jax.Array, max_s
             break
     return {
         "path": np.stack(positions),
-        "options": np.asarray(executed, np.int32),
+        "options": executed_options(np.stack(used)),
         "requested_options": np.asarray(requested, np.int32),
         "waypoints": np.asarray(waypoints, np.int32).reshape(-1, 2),
         "background": np.stack(backgrounds),
@@ -242,6 +239,13 @@ def record_episode(env, params: EnvParams, policy: Policy, key: jax.Array, max_s
         "truncated": np.asarray(truncated),
         **{name: np.asarray(value) for name, value in info.items()},
     }
+
+
+def executed_options(options_used: np.ndarray) -> np.ndarray:
+    """int32[T] option that ran at each step, from int[T + 1, 2] activation counters (Penetration, Boost) before
+    the first step and after each: a masked request runs as NoOp, so what ran is read off the counters."""
+    activated = np.diff(np.asarray(options_used), axis=0)
+    return np.where(activated[:, 0] > 0, PENETRATION, np.where(activated[:, 1] > 0, BOOST, NOOP)).astype(np.int32)
 
 
 def make_rollout(env, policy: Policy, num_envs: int, num_steps: int, accumulate: Callable, initial) -> Callable:
