@@ -274,7 +274,7 @@ def train_chunks(config: AirCombatConfig, session: HostSession, host_env: Staged
             better = progress.add_validation(summaries, host_state.params, time_metric="tte")
             progress.save(checkpointer, host_state)
             title = f"{config.name}: {config.algo} on {config.scenario}, {config.seeds} seeds"
-            policy = "greedy" if config.algo in baselines.OFF_POLICY_ALGORITHMS else config.eval_policy
+            policy = config_layers.evaluation_policy(config)
             outputs.write_training_outputs(run_dir, config, progress, title, policy=f"{policy} policy")
             marks = " ".join(f"{s['success']:.2f}{'*' if b else ''}" for s, b in zip(summaries, better, strict=True))
             print(f"  val success per seed {marks} (* new best), checkpoint {progress.chunk}")

@@ -69,6 +69,12 @@ def resolve_train(algo: str, train: TrainConfig, preset_train: TrainConfig) -> T
         raise ConfigError(f"train: {error}") from None
 
 
+def evaluation_policy(config) -> str:
+    """What an experiment's evaluation plays: the off-policy baselines their own greedy policy, the PPO family
+    the config's `eval_policy` ("greedy": argmax a_d and the mean a_c; "sample": the trained stochastic policy)."""
+    return "greedy" if config.algo in OFF_POLICY_ALGORITHMS else config.eval_policy
+
+
 def resolve_offpolicy(algo: str, offpolicy: OffPolicyConfig, preset_offpolicy: OffPolicyConfig) -> OffPolicyConfig:
     """The off-policy config `algo` runs, by the same rule (unchanged for the on-policy algorithms)."""
     if algo not in OFF_POLICY_ALGORITHMS:

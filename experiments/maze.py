@@ -9,6 +9,9 @@ Presets give the defaults, the command line overrides them: `default` (Easy lear
 laptop CPU), `paper` (Learn-to-Follow's ~5M-parameter ResNet, 1024 envs, 20M steps: for GPUs) and `tiny`
 (seconds, for tests). Trainer fields are set with `--train.<field>` (`--train.num-envs 32`).
 
+**Evaluation policy** (`--eval-policy`): `sample` (default) plays the trained stochastic policy at validation and
+test, `greedy` its argmax a_d and mean a_c; the off-policy baselines always play their own greedy policy.
+
 **Which train fields follow `--algo`**: a field keeps the value you set (the preset's value counts as
 not set); every field you did not set comes from `config_for(algo)`, i.e. the algorithm's switches win
 over the preset (H-PPO gets `warmup_updates=0` and no representation under every preset), and your own
@@ -88,8 +91,9 @@ def build_trainer(config: ExperimentConfig, make_train: Callable = ppo.make_trai
         init, update_chunk = make_train(config.train, env, train_params)
 
         def make_evaluate(split):
+            greedy = config.eval_policy == "greedy"
             return evaluation.make_evaluate(
-                config.train, env, split_params[split], config.eval_episodes, record_paths=record(split)
+                config.train, env, split_params[split], config.eval_episodes, greedy, record_paths=record(split)
             )
 
     evaluate = {split: mesh.map(make_evaluate(split), num_args=2) for split in ("val", "test")}
@@ -170,7 +174,8 @@ def train_chunks(
             better = progress.add_validation(summaries, host_state.params)
             progress.save(checkpointer, host_state)
             title = f"{config.name}: {config.algo} on {config.difficulty}, {config.seeds} seeds"
-            outputs.write_training_outputs(run_dir, config, progress, title)
+            policy = f"{config_layers.evaluation_policy(config)} policy"
+            outputs.write_training_outputs(run_dir, config, progress, title, policy=policy)
             marks = " ".join(f"{s['success']:.2f}{'*' if b else ''}" for s, b in zip(summaries, better, strict=True))
             print(f"  val success per seed {marks} (* new best), checkpoint {progress.chunk}")
 

@@ -32,6 +32,11 @@ class ExperimentConfig:
     resume: bool = False  # continue the run directory's latest checkpoint (a new run if it has none)
     eval_every: int = 5  # chunks between validation evaluations (each one also saves a checkpoint)
     eval_episodes: int = 128  # episodes per seed of every validation and of the final test evaluation
+    # the PPO family's evaluation policy: the trained stochastic one, or argmax a_d and the mean a_c. Sampling by
+    # default, measured: on Hard a greedy policy that once heads into a wall sees the same observation again and
+    # repeats the move to the horizon (README "Why the learners fell below the follower on Hard"); the off-policy
+    # baselines always play their own greedy policy
+    eval_policy: Literal["sample", "greedy"] = "sample"
     num_devices: int | None = None  # devices the seeds are spread over (None: min(local devices, seeds))
     seed: int = 0  # base seed
     train: TrainConfig = TrainConfig()  # trainer hyperparameters (the algo rule of the module docstring applies)

@@ -28,8 +28,8 @@ from envs_jax.maze import layouts, oracle, render
 
 SPLITS = ("train", "val", "test")
 METRICS = (
-    "success", "time_to_goal", "coverage", "penetrations_used", "boosts_used", "collisions", "invalid_options",
-    "oracle_time", "optimality_ratio",
+    "success", "time_to_goal", "coverage", "penetrations_used", "boosts_used", "collisions", "blocked_moves",
+    "invalid_options", "oracle_time", "optimality_ratio",
 )  # fmt: skip
 
 
@@ -119,6 +119,7 @@ COLUMNS = (
     ("penetr.", "penetrations_used", ">8.3f"),
     ("boosts", "boosts_used", ">7.3f"),
     ("collisions", "collisions", ">10.3f"),
+    ("blocked", "blocked_moves", ">8.3f"),
 )
 
 

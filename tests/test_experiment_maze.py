@@ -20,7 +20,7 @@ import pytest
 
 import envs_jax.maze as maze
 import experiments
-from experiments import checkpointing, reporting
+from experiments import checkpointing, config_layers, reporting
 from experiments import maze as experiment
 from tart_jax import evaluate as evaluation
 from tart_jax import ppo
@@ -334,3 +334,23 @@ def test_the_blockage_picture_draws_the_first_resolved_episode_or_nothing(tmp_pa
     result["paths"]["options_used"][1, 2:, 2, 0] = 1  # a Penetration at step 2
     written = experiment.render_resolved_blockage(tmp_path / "blockage.png", config, result, walls)
     assert written == tmp_path / "blockage.png" and written.stat().st_size > 0
+
+
+@pytest.mark.timeout(300)
+def test_the_evaluation_policy_samples_by_default_and_greedy_repeats_itself():
+    """`--eval-policy` (default sample) reaches the evaluation: the greedy TART policy plays the same episodes
+    under any key on a fixed start and goal (why it can stay stuck: README), the sampled one does not; the
+    off-policy baselines play greedy whatever the flag."""
+    assert experiment.parse_args([]).eval_policy == "sample"
+    assert experiment.parse_args(["--eval-policy", "greedy"]).eval_policy == "greedy"
+    assert config_layers.evaluation_policy(experiment.parse_args(["--algo", "pdqn"])) == "greedy"
+    config = experiment.resolve(experiment.preset_config("tiny", algo="hppo")).train  # the PPO family's smallest graph
+    env, params = maze.from_ascii(["S.#.......", "..#..##...", "......#..G"])
+    runner = jax.jit(ppo.make_train(config, env, params)[0])(jax.random.key(0))
+    episodes = {}
+    for greedy in (True, False):
+        evaluate = jax.jit(evaluation.make_evaluate(config, env, params, 16, deterministic=greedy))
+        episodes[greedy] = [evaluate(runner.params, jax.random.key(k))["episode"]["episode_return"] for k in (1, 2)]
+    np.testing.assert_array_equal(*episodes[True])
+    assert np.all(episodes[True][0] == episodes[True][0][0])  # every env the same episode
+    assert not np.array_equal(*episodes[False])

@@ -169,6 +169,21 @@ def test_rewards_of_each_kind():
     assert positions(out) == [(0, 1), (0, 2)] and bool(out[-1][3])
 
 
+def test_a_background_agent_in_the_way_costs_the_blocked_penalty_a_wall_the_collision_penalty():
+    env, params = maze.from_ascii(["SB..", "#...", "...G"], collision_penalty=0.1, blocked_penalty=0.3)
+    step = float(params.step_penalty)
+    out = scripted(env, params, [(NOOP, RIGHT), (NOOP, DOWN), (BOOST, RIGHT)], background_targets=[[[0, 1]]] * 3)
+    # the agent holds (0, 1); the wall (1, 0); the Boost's first sub-move is stopped by the agent, so no second
+    assert [int(o[5]["blocked_moves"]) for o in out] == [1, 1, 2] and int(out[-1][5]["collisions"]) == 3
+    np.testing.assert_allclose([float(o[2]) for o in out], [-step - 0.3, -step - 0.1, -step - 0.3 - params.boost_cost],
+                               rtol=1e-6)  # fmt: skip
+    env, params = maze.from_ascii(["S.B.", "....", "...G"], blocked_penalty=0.3)  # Boost's second sub-move blocked
+    out = scripted(env, params, [(BOOST, RIGHT)], background_targets=[[[0, 2]]])
+    assert positions(out) == [(0, 1)] and int(out[0][1].collisions) == 1 == int(out[0][5]["blocked_moves"])
+    paid = params.waypoint_reward * int(out[0][1].waypoints_reached)
+    np.testing.assert_allclose(float(out[0][2]), -step + paid - 0.3 - params.boost_cost, rtol=1e-6)
+
+
 def test_truncation_at_the_horizon_and_auto_reset():
     env, params = maze.from_ascii(["S...", "....", "...G"], horizon=5)
     _, state = env.reset(jax.random.PRNGKey(0), params)

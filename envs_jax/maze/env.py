@@ -134,6 +134,7 @@ class MazeEnv(Environment):
             waypoints=jnp.stack([start, start]),
             visited=dynamics.occupancy(start[None], self.height, self.width),
             collisions=jnp.int32(0),
+            blocked_moves=jnp.int32(0),
             options_used=jnp.zeros((2,), jnp.int32),
             invalid_options=jnp.int32(0),
             waypoints_reached=jnp.int32(0),
@@ -256,6 +257,10 @@ class MazeEnv(Environment):
         final = jnp.where(relocate, self._nearest_free_cell(second, background, state.layout, params), second)
 
         collisions = (~first_ok).astype(jnp.int32) + (attempt & ~second_ok).astype(jnp.int32)
+        # of those, the sub-moves only a background agent stopped (the cell was enterable)
+        blocked = ~first_ok & enterable(state.agent_pos + move, penetrating)
+        second_blocked = attempt & enterable(second_target, penetrating) & ~free_of_agents
+        blocks = blocked.astype(jnp.int32) + second_blocked.astype(jnp.int32)
         waypoint_hits = (first_ok & jnp.all(first == state.waypoints[0])).astype(jnp.int32) + (
             second_ok & jnp.all(second == state.waypoints[1])
         ).astype(jnp.int32)
@@ -265,7 +270,8 @@ class MazeEnv(Environment):
         reward = (
             -params.step_penalty
             + params.waypoint_reward * waypoint_hits
-            - params.collision_penalty * collisions
+            - params.collision_penalty * (collisions - blocks)
+            - params.blocked_penalty * blocks
             - jnp.where(activate[0], params.penetration_cost, 0.0)
             - jnp.where(activate[1], params.boost_cost, 0.0)
             + jnp.where(terminated, params.goal_reward, 0.0)
@@ -285,7 +291,6 @@ class MazeEnv(Environment):
         ended = active & ((timer == 0) | terminated)
         progress = start_distance - distance_after
         useful = ended & (progress > time - start_time)
-        blocked = ~first_ok & enterable(state.agent_pos + move, penetrating)  # no wall nor edge: an agent
         after_blockage = jnp.where(activate[0], state.blocked_streak >= BLOCKAGE_STEPS, state.blockage_penetration)
         background_moved = moved[1:]
         arrived = jnp.all(background == state.background_goal, axis=-1)
@@ -300,6 +305,7 @@ class MazeEnv(Environment):
             option_timer=timer,
             visited=visited,
             collisions=state.collisions + collisions,
+            blocked_moves=state.blocked_moves + blocks,
             options_used=state.options_used + activate,
             invalid_options=state.invalid_options + ((option != NOOP) & ~valid),
             waypoints_reached=state.waypoints_reached + waypoint_hits,
@@ -351,6 +357,7 @@ class MazeEnv(Environment):
             "blockage_penetrations": state.blockage_penetrations,
             "resolved_blockages": state.resolved_blockages,
             "collisions": state.collisions,
+            "blocked_moves": state.blocked_moves,  # the collisions that only a background agent caused
             "invalid_options": state.invalid_options,
             "waypoints_reached": state.waypoints_reached,
             "episode_return": state.episode_return,

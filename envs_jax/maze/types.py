@@ -48,7 +48,8 @@ class EnvParams:
     goal_reward: float = 1.0  # sparse reward on reaching the goal
     step_penalty: float = 0.02  # subtracted every step (above the waypoint reward: shorter in time pays)
     waypoint_reward: float = 0.01  # per sub-move onto the planner's next cell (Learn-to-Follow's 0.01)
-    collision_penalty: float = 0.01  # per failed sub-move (wall, map edge or an agent in the way)
+    collision_penalty: float = 0.01  # per failed sub-move into a wall or the map edge
+    blocked_penalty: float = 0.01  # per failed sub-move that only a background agent stopped (Hard)
     penetration_cost: float = 0.02  # per Penetration activation
     boost_cost: float = 0.01  # per Boost activation
     agent_path_cost: float = 3.0  # planner's extra cost of entering a cell a visible background agent holds
@@ -67,6 +68,7 @@ class EnvState:
     waypoints: jax.Array  # int32[2, 2]: path[1], path[2] of the plan shown in the last observation
     visited: jax.Array  # bool[H, W]: cells the agent has stood on (occupancy coverage)
     collisions: jax.Array  # int32: failed sub-moves this episode
+    blocked_moves: jax.Array  # int32: of those, the ones only a background agent stopped (Hard's jams)
     options_used: jax.Array  # int32[2]: activations of [Penetration, Boost] this episode
     invalid_options: jax.Array  # int32: masked option requests (executed as NoOp)
     waypoints_reached: jax.Array  # int32: sub-moves that landed on their waypoint
