@@ -237,7 +237,8 @@ class MazeEnv(Environment):
         positions = jnp.concatenate([state.agent_pos[None], state.background_pos])
         targets = jnp.concatenate([(state.agent_pos + move)[None], background_targets])
         is_agent = jnp.arange(positions.shape[0]) == 0
-        moved_to, moved = dynamics.resolve_soft(positions, targets, enterable(targets, is_agent & penetrating))
+        target_enterable = enterable(targets, is_agent & penetrating)
+        moved_to, moved = dynamics.resolve_soft(positions, targets, target_enterable)
         first, first_ok, background = moved_to[0], moved[0], moved_to[1:]
 
         # Sub-move 2 (Boost): the agent alone, the background agents hold the cells they just took.
@@ -248,7 +249,8 @@ class MazeEnv(Environment):
         free_of_agents = ~held[
             jnp.clip(second_target[0], 0, self.height - 1), jnp.clip(second_target[1], 0, self.width - 1)
         ]
-        second_ok = attempt & enterable(second_target, penetrating) & free_of_agents
+        second_enterable = enterable(second_target, penetrating)
+        second_ok = attempt & second_enterable & free_of_agents
         second = jnp.where(second_ok, second_target, first)
 
         # Penetration expiring with the agent inside a wall: relocate to the nearest free cell.
@@ -258,8 +260,8 @@ class MazeEnv(Environment):
 
         collisions = (~first_ok).astype(jnp.int32) + (attempt & ~second_ok).astype(jnp.int32)
         # of those, the sub-moves only a background agent stopped (the cell was enterable)
-        blocked = ~first_ok & enterable(state.agent_pos + move, penetrating)
-        second_blocked = attempt & enterable(second_target, penetrating) & ~free_of_agents
+        blocked = ~first_ok & target_enterable[0]
+        second_blocked = attempt & second_enterable & ~free_of_agents
         blocks = blocked.astype(jnp.int32) + second_blocked.astype(jnp.int32)
         waypoint_hits = (first_ok & jnp.all(first == state.waypoints[0])).astype(jnp.int32) + (
             second_ok & jnp.all(second == state.waypoints[1])
