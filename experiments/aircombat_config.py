@@ -15,6 +15,8 @@ import dataclasses
 from pathlib import Path
 from typing import Literal
 
+import tyro
+
 from experiments import config_layers
 from experiments.config_layers import Algo, ConfigError
 from sims.aircombat.scenarios import SCENARIOS
@@ -44,6 +46,9 @@ class AirCombatConfig:
     replays_per_seed: int = 2  # test episodes per seed saved as ACMI + track PNG (a win and a loss where both occur)
     num_workers: int | None = None  # pool worker processes (None: one per core; 0: in-process)
     seed: int = 0  # base seed
+    # whether train / offpolicy already hold the layered values (config_layers.layer: preset_config, the CLI, a
+    # sweep); False for a config built by hand, whose sections resolve() layers by inference. Not a flag
+    layered: tyro.conf.Suppress[bool] = False
     train: TrainConfig = TrainConfig()  # trainer hyperparameters (the layering rule of config_layers applies)
     offpolicy: OffPolicyConfig = OffPolicyConfig()  # the off-policy baselines' hyperparameters (the same rule)
 
@@ -103,7 +108,7 @@ PRESETS: dict[str, dict] = {
     },
 }
 # fields that do not change what a run computes: they may differ between a run and its --resume
-RESUMABLE_FIELDS = ("resume", "total_steps", "out_dir", "num_workers", "replays_per_seed", "test_episodes")
+RESUMABLE_FIELDS = ("resume", "layered", "total_steps", "out_dir", "num_workers", "replays_per_seed", "test_episodes")
 
 
 def preset_config(preset: str = "default", **fields) -> AirCombatConfig:

@@ -5,12 +5,20 @@ A checkpoint is one dict of numpy arrays and nested dicts of them, saved with or
 previous checkpoint). Pytrees whose structure orbax does not know (the RunnerState, flax params, optax
 states) are stored as their flat list of leaves, `{"leaf_00000": ..., ...}`, and rebuilt with the treedef
 of a template (the freshly built trainer's `jax.eval_shape`), checking every leaf's shape and dtype.
+A checkpoint that does not restore (a file truncated by a full disk or a kill outside orbax's rename) is moved to
+`<directory>.unrestorable/<step>` by `latest_restorable_step`, which falls back to the newest one that restores,
+so `--resume` continues from the checkpoint before it instead of failing in orbax.
 Orbax refuses zero-size arrays (the maze without background agents has int32[B, 0, 2] positions): those
 leaves are left out and rebuilt empty from the template.
 """
 
 from __future__ import annotations
 
+import os
+import shutil
+import sys
+import tempfile
+import time
 from pathlib import Path
 
 import jax
@@ -54,9 +62,27 @@ class Checkpointer:
         self.directory = Path(directory).absolute()
         options = ocp.CheckpointManagerOptions(max_to_keep=MAX_TO_KEEP, enable_async_checkpointing=False, create=True)
         self.manager = ocp.CheckpointManager(self.directory, options=options)
+        self._restored = None  # (step, tree) that latest_restorable_step restored, so restore() does not repeat it
 
     def latest_step(self) -> int | None:
         return self.manager.latest_step()
+
+    def latest_restorable_step(self) -> int | None:
+        """The newest step that restores (None: none is left); newer ones that do not are named on stderr and moved
+        to `<directory>.unrestorable/` (kept for a look, out of orbax's way: the run saves their steps again)."""
+        for step in sorted(self.manager.all_steps(), reverse=True):
+            try:
+                self._restored = (step, self.restore(step))
+                return step
+            except Exception as error:  # orbax / tensorstore raise ValueError, JSONDecodeError, OSError, ...
+                aside = self.directory.with_name(self.directory.name + ".unrestorable") / f"{step}-{time.time_ns()}"
+                aside.parent.mkdir(parents=True, exist_ok=True)
+                shutil.move(self.directory / str(step), aside)
+                self.manager.reload()
+                first_line = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
+                print(f"checkpoint {step} in {self.directory} does not restore ({type(error).__name__}: "
+                      f"{first_line[:200]}); moved to {aside}, trying the one before it", file=sys.stderr)  # fmt: skip
+        return None
 
     def save(self, step: int, tree: dict) -> None:
         """Save `tree` (nested dicts of numpy arrays) as checkpoint `step`, synchronously."""
@@ -68,6 +94,8 @@ class Checkpointer:
         step = self.latest_step() if step is None else step
         if step is None:
             raise FileNotFoundError(f"no checkpoint in {self.directory}")
+        if self._restored is not None and self._restored[0] == step:
+            return self._restored[1]
         restored = self.manager.restore(step, args=ocp.args.StandardRestore())
         return jax.tree.map(np.asarray, restored)
 
@@ -79,3 +107,19 @@ def has_checkpoints(directory: Path) -> bool:
     """Whether `directory` holds any finished orbax checkpoint step (without creating it)."""
     directory = Path(directory)
     return directory.is_dir() and any(path.is_dir() and path.name.isdigit() for path in directory.iterdir())
+
+
+def check_writable(directory: Path) -> None:
+    """PermissionError / NotADirectoryError naming `directory` (created if missing) unless a file can be written
+    in it: found before training, not at the first save a chunk later."""
+    directory = Path(directory)
+    if directory.exists() and not directory.is_dir():
+        raise NotADirectoryError(f"{directory} is not a directory: checkpoints cannot be saved there")
+    try:
+        directory.mkdir(parents=True, exist_ok=True)
+        handle, probe = tempfile.mkstemp(dir=directory, prefix=".write-probe.")
+        os.close(handle)
+        os.remove(probe)
+    except OSError as error:
+        message = f"{directory} is not writable ({error.strerror}): checkpoints cannot be saved there"
+        raise PermissionError(message) from None

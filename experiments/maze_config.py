@@ -11,6 +11,8 @@ import dataclasses
 from pathlib import Path
 from typing import Literal
 
+import tyro
+
 from experiments import config_layers, seeds
 from experiments.config_layers import Algo, ConfigError, flat_config  # noqa: F401 (this module's API)
 from tart_jax.baselines.config import OffPolicyConfig
@@ -39,6 +41,9 @@ class ExperimentConfig:
     eval_policy: Literal["sample", "greedy"] = "sample"
     num_devices: int | None = None  # devices the seeds are spread over (None: min(local devices, seeds))
     seed: int = 0  # base seed
+    # whether train / offpolicy already hold the layered values (config_layers.layer: preset_config, the CLI, a
+    # sweep); False for a config built by hand, whose sections resolve() layers by inference. Not a flag
+    layered: tyro.conf.Suppress[bool] = False
     train: TrainConfig = TrainConfig()  # trainer hyperparameters (the algo rule of the module docstring applies)
     # the off-policy baselines' hyperparameters (paddpg, pdqn, mpdqn, hyar; the same algo rule applies)
     offpolicy: OffPolicyConfig = OffPolicyConfig()
@@ -88,7 +93,7 @@ PRESETS: dict[str, dict] = {
     },
 }
 # fields that do not change what a run computes: they may differ between a run and its --resume
-RESUMABLE_FIELDS = ("resume", "total_steps", "out_dir", "num_devices")
+RESUMABLE_FIELDS = ("resume", "layered", "total_steps", "out_dir", "num_devices")
 
 
 def preset_config(preset: str = "default", **fields) -> ExperimentConfig:

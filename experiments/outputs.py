@@ -14,16 +14,22 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments import reporting
+from experiments import checkpointing, reporting
+from experiments.config_layers import ConfigError
 from experiments.progress import Progress
 
 
 def open_run_dir(config, check_run_dir) -> Path:
     """`<out_dir>/<name>/` of a resolved config, guarded by `check_run_dir(config, run_dir)` (an existing run needs
-    --resume and the same config), created, with the config written to config.json."""
+    --resume and the same config), created, checked writable with its checkpoints/, with the config written to
+    config.json."""
     run_dir = Path(config.out_dir) / config.name
     check_run_dir(config, run_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
+    try:  # a read-only or misplaced directory found now, not at the first checkpoint after a chunk of training
+        checkpointing.check_writable(run_dir)
+        checkpointing.check_writable(run_dir / "checkpoints")
+    except OSError as error:
+        raise ConfigError(str(error)) from None
     reporting.write_json(dataclasses.asdict(config), run_dir / "config.json")
     return run_dir
 

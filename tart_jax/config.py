@@ -19,6 +19,7 @@ conditioning is TART against it, what a_d conditioning adds is it against H-PPO.
 from __future__ import annotations
 
 import dataclasses
+import math
 
 ALGORITHMS = ("tart", "tart-no-nce", "tart-no-vq", "hppo", "tart-no-rep")
 TORSOS = ("mlp", "gru")
@@ -108,6 +109,10 @@ class TrainConfig:
 
     def validate(self) -> TrainConfig:
         """Raise ValueError naming the field of a bad value; returns self."""
+        for field in dataclasses.fields(self):  # inf passes the range checks below and NaN would fail them unnamed
+            value = getattr(self, field.name)
+            if isinstance(value, float) and not math.isfinite(value):
+                raise ValueError(f"{field.name} must be finite, got {value}")
         positive = (
             "num_envs", "rollout_steps", "updates_per_chunk", "num_epochs", "num_minibatches", "channels",
             "state_dim", "hidden", "gru_hidden", "gru_chunk_len", "history_len", "action_embed_dim", "code_dim",

@@ -14,6 +14,7 @@ to 100 steps, a Platform one ~10-250): `exploration_fraction` of the env steps p
 from __future__ import annotations
 
 import dataclasses
+import math
 
 OFF_POLICY_ALGORITHMS = ("paddpg", "pdqn", "mpdqn", "hyar")
 
@@ -67,6 +68,10 @@ class OffPolicyConfig:
 
     def validate(self) -> OffPolicyConfig:
         """Raise ValueError naming the field of a bad value; returns self."""
+        for field in dataclasses.fields(self):  # inf passes the range checks below and NaN would fail them unnamed
+            value = getattr(self, field.name)
+            if isinstance(value, float) and not math.isfinite(value):
+                raise ValueError(f"offpolicy.{field.name} must be finite, got {value}")
         for name in ("replay_size", "replay_batch", "gradient_steps", "hidden", "policy_delay", "embed_dim",
                      "latent_dim", "vae_batch", "vae_every", "lsc_samples"):  # fmt: skip
             if getattr(self, name) < 1:
