@@ -4,6 +4,9 @@ anything runs, the dry-run plan and Table I's bold rule."""
 
 from __future__ import annotations
 
+import contextlib
+import dataclasses
+import io
 import json
 from pathlib import Path
 
@@ -34,44 +37,53 @@ def write_grid(tmp_path: Path, text: str = GRID, name: str = "grid.toml") -> Pat
     return path
 
 
-@pytest.mark.timeout(1200)
-def test_a_tiny_sweep_records_a_failure_resumes_an_interrupted_cell_skips_finished_ones_and_reports(
-    tmp_path, monkeypatch, capsys
-):
+@pytest.fixture(scope="module")
+def local_sweep(tmp_path_factory):
+    """The tiny grid run locally three times: with one cell failing and the third interrupted right after its first
+    checkpoint, again without faults, and once more with everything finished; what ran and what it printed."""
+    tmp_path = tmp_path_factory.mktemp("local")
     config = sweep.SweepConfig(grid=str(write_grid(tmp_path)), out_dir=str(tmp_path / "runs"))
-    ran = []
+    observed = {"config": config, "directory": tmp_path / "runs" / "tiny", "ran": []}
 
     def failing_run_cell(cell):
-        ran.append(cell.id)
+        observed["ran"].append(cell.id)
         if cell.id == "maze-easy-tart-no-rep":
             raise RuntimeError("injected failure")
         return sweep.run_cell(cell)
 
     save = Progress.save
 
-    def interrupted_save(self, checkpointer, state):  # the third cell is killed right after its first checkpoint
+    def interrupted_save(self, checkpointer, state):
         save(self, checkpointer, state)
         if "maze-medium-hppo" in str(checkpointer.directory):
             raise KeyboardInterrupt
 
-    monkeypatch.setattr(Progress, "save", interrupted_save)
-    with pytest.raises(KeyboardInterrupt):
-        sweep.run(config, run_cell=failing_run_cell)
-    directory = tmp_path / "runs" / "tiny"
-    assert ran == CELLS[:3]
-    failure = json.loads((directory / "maze-easy-tart-no-rep" / "failure.json").read_text())
-    assert failure["error"] == "RuntimeError: injected failure" and "Traceback" in failure["traceback"]
-    states = {cell.id: sweep_plan.cell_state(cell)[0] for cell in sweep.plan(config).cells}
-    assert states == dict(zip(CELLS, ["finished", "failed", "resume", "pending"], strict=True))
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(Progress, "save", interrupted_save)
+        with pytest.raises(KeyboardInterrupt):
+            sweep.run(config, run_cell=failing_run_cell)
+    observed["failure"] = json.loads((observed["directory"] / "maze-easy-tart-no-rep" / "failure.json").read_text())
+    observed["states"] = {cell.id: sweep_plan.cell_state(cell)[0] for cell in sweep.plan(config).cells}
+    observed["rerun"] = []
+    with contextlib.redirect_stdout(io.StringIO()) as output:
+        observed["result"] = sweep.run(config, run_cell=lambda c: observed["rerun"].append(c.id) or sweep.run_cell(c))
+    observed["output"] = output.getvalue()
+    observed["third"] = []
+    sweep.run(config, run_cell=lambda cell: observed["third"].append(cell.id))
+    return observed
 
-    monkeypatch.setattr(Progress, "save", save)
-    ran.clear()
-    capsys.readouterr()
-    result = sweep.run(config, run_cell=lambda cell: ran.append(cell.id) or sweep.run_cell(cell))
-    output = capsys.readouterr().out
-    assert ran == CELLS[1:]  # the finished cell is skipped, the failed one retried
-    assert "resumed from checkpoint 1" in output and "maze-easy-hppo: finished" in output
-    assert set(result["cells"].values()) == {"finished"}
+
+@pytest.mark.timeout(1200)
+def test_a_tiny_sweep_records_a_failure_resumes_an_interrupted_cell_skips_finished_ones_and_reports(local_sweep):
+    directory = local_sweep["directory"]
+    assert local_sweep["ran"] == CELLS[:3]  # the interrupt stopped the sweep before the fourth cell
+    failure = local_sweep["failure"]
+    assert failure["error"] == "RuntimeError: injected failure" and "Traceback" in failure["traceback"]
+    assert local_sweep["states"] == dict(zip(CELLS, ["finished", "failed", "resume", "pending"], strict=True))
+
+    assert local_sweep["rerun"] == CELLS[1:]  # the finished cell is skipped, the failed one retried
+    assert "resumed from checkpoint 1" in local_sweep["output"] and "maze-easy-hppo: finished" in local_sweep["output"]
+    assert set(local_sweep["result"]["cells"].values()) == {"finished"}
     assert not (directory / "maze-easy-tart-no-rep" / "failure.json").exists()
 
     report = json.loads((directory / "report.json").read_text())
@@ -83,10 +95,26 @@ def test_a_tiny_sweep_records_a_failure_resumes_an_interrupted_cell_skips_finish
     assert table["mean"] == summary["test"]["success"]["mean"] and table["paper_mean"] == 0.746
     markdown = (directory / "report.md").read_text()
     assert "1 seeds" in markdown and "rliable (maze): not computed" in markdown
+    assert local_sweep["third"] == []  # everything finished: nothing runs, the report is rewritten
 
-    ran.clear()
-    sweep.run(config, run_cell=lambda cell: ran.append(cell.id))
-    assert ran == []  # everything finished: nothing runs, the report is rewritten
+
+@pytest.mark.timeout(1200)
+def test_the_same_sweep_as_ray_tasks_gives_the_same_numbers(local_sweep, tmp_path):
+    ray = pytest.importorskip("ray")
+    config = dataclasses.replace(local_sweep["config"], out_dir=str(tmp_path / "runs"), ray_address="local")
+    ray.init(num_cpus=2, include_dashboard=False, object_store_memory=80 * 2**20, log_to_driver=False)
+    try:
+        result = sweep.run(config, run_cell=lambda cell: pytest.fail("a Ray sweep ran a cell in the driver"))
+    finally:
+        ray.shutdown()
+    assert set(result["cells"].values()) == {"finished"}
+    for cell in CELLS:  # a killed, resumed cell on the local path, a straight run here: the same numbers
+        with np.load(local_sweep["directory"] / cell / "final_metrics.npz") as local, \
+                np.load(tmp_path / "runs" / "tiny" / cell / "final_metrics.npz") as remote:  # fmt: skip
+            assert set(local) == set(remote)
+            for name in local:
+                np.testing.assert_array_equal(local[name], remote[name], err_msg=f"{cell} {name}")
+    assert (tmp_path / "runs" / "tiny" / "report.md").exists()
 
 
 @pytest.mark.parametrize(

@@ -143,9 +143,7 @@ class EnvPool:
             self._arrays = layout_views(bytearray(nbytes), self._layout)
             self._runner = EnvRunner(env_fn, 0, num_envs)
         else:
-            self._ctx = mp.get_context(_START_METHOD)
-            self._shm = SharedMemory(create=True, size=nbytes)
-            self._arrays = layout_views(self._shm.buf, self._layout)
+            self._arrays = self._open_transport(nbytes)
         # registered before any worker starts, so a failed start (or a pool never closed) still cleans up
         self._finalizer = weakref.finalize(self, _shutdown, self._workers, self._runner, self._shm, self._polite)
         blocks = np.array_split(np.arange(num_envs), max(num_workers, 1))
@@ -158,6 +156,13 @@ class EnvPool:
         except BaseException:
             self.close()
             raise
+
+    def _open_transport(self, nbytes: int) -> dict[str, np.ndarray]:
+        """The arrays the workers and the parent share: one shared-memory block (sims.aircombat.ray_pool's actors
+        send their rows instead)."""
+        self._ctx = mp.get_context(_START_METHOD)
+        self._shm = SharedMemory(create=True, size=nbytes)
+        return layout_views(self._shm.buf, self._layout)
 
     @property
     def worker_pids(self) -> list[int]:
@@ -349,14 +354,26 @@ def default_num_workers(num_envs: int) -> int:
     return 0 if cores < 2 else min(cores, num_envs)
 
 
-def make_pool(scenario: Any, num_envs: int, num_workers: int | None = None, seed: int = 0, **kw: Any) -> EnvPool:
+def make_pool(
+    scenario: Any, num_envs: int, num_workers: int | None = None, seed: int = 0, backend: str = "process", **kw: Any
+) -> EnvPool:
     """An `EnvPool` of `AirCombatEnv(scenario=scenario)` ("easy" | "medium" | "hard" | a ScenarioConfig).
 
-    num_workers None picks `default_num_workers(num_envs)`; kw go to `EnvPool` (timeout_s, start_timeout_s).
+    backend "process": worker processes on this machine (num_workers None picks `default_num_workers(num_envs)`);
+    "ray": Ray actors on the cluster this process joined (sims.aircombat.ray_pool; num_workers None: one per
+    cluster CPU, up to num_envs), same API, restarts and timeouts. kw go to the pool (timeout_s, start_timeout_s).
     Shapes as in `EnvPool`.
     """
     # imported here so that importing the pool loads neither jsbsim nor the env
     from sims.aircombat.env import AirCombatEnv
 
+    env_fn = functools.partial(AirCombatEnv, scenario=scenario)
+    if backend == "ray":
+        from sims.aircombat.ray_pool import RayEnvPool, default_num_actors
+
+        workers = default_num_actors(num_envs) if num_workers is None else num_workers
+        return RayEnvPool(env_fn, num_envs, workers, seed, **kw)
+    if backend != "process":
+        raise ValueError(f"backend must be 'process' or 'ray', got {backend!r}")
     workers = default_num_workers(num_envs) if num_workers is None else num_workers
-    return EnvPool(functools.partial(AirCombatEnv, scenario=scenario), num_envs, workers, seed, **kw)
+    return EnvPool(env_fn, num_envs, workers, seed, **kw)
