@@ -12,10 +12,10 @@ laptop CPU), `paper` (Learn-to-Follow's ~5M-parameter ResNet, 1024 envs, 20M ste
 **Evaluation policy** (`--eval-policy`): `sample` (default) plays the trained stochastic policy at validation and
 test, `greedy` its argmax a_d and mean a_c; the off-policy baselines always play their own greedy policy.
 
-**Which train fields follow `--algo`**: a field keeps the value you set (the preset's value counts as
-not set); every field you did not set comes from `config_for(algo)`, i.e. the algorithm's switches win
-over the preset (H-PPO gets `warmup_updates=0` and no representation under every preset), and your own
-values win over both (`--algo tart --train.use-nce False` is TART w/o L_NCE).
+**Which train fields follow `--algo`** (experiments/config_layers.py): every field you give on the command line
+keeps your value, even one equal to the preset's; every field you did not give comes from `config_for(algo)`, i.e.
+the algorithm's switches win over the preset (H-PPO gets `warmup_updates=0` and no representation under every
+preset), and your own values win over both (`--algo tart --train.no-use-nce` is TART w/o L_NCE).
 
 Outputs in `<out_dir>/<name>/`: config.json, curves.npz/csv (per seed per update), eval.npz/csv (the
 validation evaluations), final_metrics.npz/csv (per-seed test metrics of the best checkpoints),

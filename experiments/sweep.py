@@ -6,7 +6,8 @@
     python -m experiments.sweep --name table1 --report-only                # rebuild the report of the runs so far
 
 Suites: `table1` (the paper's seven columns and our tart-no-rep control, on the three maze difficulties and the
-three air-combat scenarios) and `ablations` (TART, its three ablations and H-PPO). `--grid FILE` replaces the suite
+three air-combat scenarios), `ablations` (TART, its three ablations and H-PPO) and `smoke` (2 x 2 tiny maze cells
+of one seed: a machine or a cluster checked end to end in minutes). `--grid FILE` replaces the suite
 by a grid file (experiments/sweep_plan.py's docstring gives its keys and the order of the config layers); every
 cell of it is built and checked before the first one runs, and a bad field is named with its cell.
 
@@ -45,7 +46,7 @@ from experiments.sweep_plan import Cell, Plan
 class SweepConfig:
     """One sweep: a grid of cells, the fields set for all of them, and where it runs."""
 
-    suite: Literal["table1", "ablations"] = "table1"  # the built-in grid (ignored when --grid is given)
+    suite: Literal["table1", "ablations", "smoke"] = "table1"  # the built-in grid (ignored when --grid is given)
     grid: str | None = None  # a grid file (.toml, .yaml, .yml; experiments/sweep_plan.py) instead of the suite
     name: str | None = None  # the sweep directory under out_dir (None: the grid's `name`, its file's stem, the suite)
     out_dir: str = "runs"  # parent of the sweep directory

@@ -43,6 +43,11 @@ SUITES: dict[str, dict] = {
     suite: {"cells": [{"domain": domain, "scenario": list(SCENARIOS), "algo": list(algos)} for domain in DOMAIN_NAMES]}
     for suite, algos in (("table1", TABLE1_ALGOS), ("ablations", ABLATION_ALGOS))
 }
+# a few minutes on a laptop: checks a machine or a cluster end to end (the tests' and the Ray overhead benchmark's)
+SUITES["smoke"] = {
+    "preset": "tiny", "seeds": 1, "set": {"eval_episodes": 4},
+    "cells": [{"domain": "maze", "scenario": ["easy", "medium"], "algo": ["hppo", "tart-no-rep"]}],
+}  # fmt: skip
 GRID_KEYS = {"name", "preset", "seeds", "total_steps", "set", "cells"}
 CELL_KEYS = {"domain", "scenario", "algo", "set"}
 

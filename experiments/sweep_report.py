@@ -216,7 +216,7 @@ def plot_curves(results: dict[str, dict], domain: str, scenario: str, path: Path
     figure, ax = _pyplot().subplots(figsize=(6.5, 4))
     for algo, run in runs.items():
         steps, success = np.asarray(run["curve"]["env_steps"]), np.asarray(run["curve"]["success"])
-        (line,) = ax.plot(steps, success.mean(axis=0), marker="o", markersize=2, label=f"{algo} ({len(success)})")
+        (line,) = ax.plot(steps, success.mean(axis=0), marker="o", markersize=2, label=f"{algo} ({len(success)} seeds)")
         ax.fill_between(steps, success.min(axis=0), success.max(axis=0), color=line.get_color(), alpha=0.15)
     ax.set(xlabel="env steps per seed", ylabel="validation success", ylim=(-0.02, 1.02),
            title=f"{domain} {scenario}: validation success (mean over seeds, range shaded)")  # fmt: skip

@@ -39,11 +39,12 @@ def write_grid(tmp_path: Path, text: str = GRID, name: str = "grid.toml") -> Pat
 
 @pytest.fixture(scope="module")
 def local_sweep(tmp_path_factory):
-    """The tiny grid run locally three times: with one cell failing and the third interrupted right after its first
-    checkpoint, again without faults, and once more with everything finished; what ran and what it printed."""
+    """The smoke suite (GRID, built in) run locally three times: with one cell failing and the third interrupted
+    right after its first checkpoint, again without faults, and once more with everything finished; what ran and
+    what it printed."""
     tmp_path = tmp_path_factory.mktemp("local")
-    config = sweep.SweepConfig(grid=str(write_grid(tmp_path)), out_dir=str(tmp_path / "runs"))
-    observed = {"config": config, "directory": tmp_path / "runs" / "tiny", "ran": []}
+    config = sweep.SweepConfig(suite="smoke", out_dir=str(tmp_path / "runs"))
+    observed = {"config": config, "directory": tmp_path / "runs" / "smoke", "ran": []}
 
     def failing_run_cell(cell):
         observed["ran"].append(cell.id)
@@ -110,11 +111,11 @@ def test_the_same_sweep_as_ray_tasks_gives_the_same_numbers(local_sweep, tmp_pat
     assert set(result["cells"].values()) == {"finished"}
     for cell in CELLS:  # a killed, resumed cell on the local path, a straight run here: the same numbers
         with np.load(local_sweep["directory"] / cell / "final_metrics.npz") as local, \
-                np.load(tmp_path / "runs" / "tiny" / cell / "final_metrics.npz") as remote:  # fmt: skip
+                np.load(tmp_path / "runs" / "smoke" / cell / "final_metrics.npz") as remote:  # fmt: skip
             assert set(local) == set(remote)
             for name in local:
                 np.testing.assert_array_equal(local[name], remote[name], err_msg=f"{cell} {name}")
-    assert (tmp_path / "runs" / "tiny" / "report.md").exists()
+    assert (tmp_path / "runs" / "smoke" / "report.md").exists()
 
 
 @pytest.mark.parametrize(
@@ -156,7 +157,7 @@ def test_yaml_grids_dry_run_filters_and_the_command_line_layer(tmp_path, capsys)
     assert not (tmp_path / "mine").exists()
 
 
-def test_the_built_in_suites_plan_table_one_and_the_ablations(tmp_path):
+def test_the_built_in_suites_plan_table_one_the_ablations_and_the_smoke_grid(tmp_path):
     table1 = sweep.plan(sweep.SweepConfig(out_dir=str(tmp_path)))
     assert len(table1.cells) == 2 * 3 * 8 and table1.cells[0].id == "maze-easy-tart"
     assert {c.algo for c in table1.cells} == set(sweep_plan.TABLE1_ALGOS)
@@ -164,6 +165,12 @@ def test_the_built_in_suites_plan_table_one_and_the_ablations(tmp_path):
     assert hppo.train.warmup_updates == 0 and not hppo.train.use_representation and hppo.resume
     ablations = sweep.plan(sweep.SweepConfig(suite="ablations", domains=("maze",), out_dir=str(tmp_path)))
     assert [c.id for c in ablations.cells][:5] == [f"maze-easy-{a}" for a in sweep_plan.ABLATION_ALGOS]
+    grid = sweep.plan(sweep.SweepConfig(grid=str(write_grid(tmp_path)), out_dir=str(tmp_path)))
+    smoke = sweep.plan(sweep.SweepConfig(suite="smoke", out_dir=str(tmp_path)))
+    assert [c.id for c in smoke.cells] == [c.id for c in grid.cells] == CELLS
+    assert [c.config.name for c in smoke.cells] == [c.config.name for c in grid.cells]  # GRID is the smoke suite
+    assert [dataclasses.replace(c.config, out_dir="") for c in smoke.cells] == [
+        dataclasses.replace(c.config, out_dir="") for c in grid.cells]  # fmt: skip
 
 
 def test_the_best_is_bold_only_where_its_interval_lies_above_every_other():
@@ -177,3 +184,27 @@ def test_the_best_is_bold_only_where_its_interval_lies_above_every_other():
     assert sweep_report.best_by_interval(wide) is None
     assert sweep_report.best_by_interval({"a": stat(0.8, 0.7, 0.9)}) is None
     assert np.isclose(sweep_report.PAPER["maze"]["hard"]["tart"][0], 72.8)
+
+
+def test_rliable_compares_tart_with_each_baseline_only_with_enough_seeds(tmp_path):
+    cells = [sweep_plan.Cell("maze", s, a, None) for s in ("easy", "hard") for a in ("tart", "hppo", "pdqn")]
+    rng = np.random.default_rng(0)
+    level = {"tart": 0.9, "hppo": 0.5, "pdqn": 0.88}
+
+    def result(algo, seeds):
+        return {"domain": "maze", "test": {"success": {"per_seed": (level[algo] + 0.01 * rng.standard_normal(seeds))
+                                                        .tolist()}}}  # fmt: skip
+
+    results = {f"maze-{c.scenario}-{c.algo}": result(c.algo, 4) for c in cells}
+    comparison = sweep_report.rliable_comparisons(results, "maze", cells, tmp_path)
+    improvement = comparison["probability_of_improvement"]
+    assert improvement["hppo"]["probability"] == 1.0 and improvement["hppo"]["ci_low"] == 1.0
+    close = improvement["pdqn"]
+    assert 0.5 < close["probability"] <= 1.0 and close["ci_low"] <= close["probability"] <= close["ci_high"]
+    assert (tmp_path / "profiles_maze.png").stat().st_size > 0
+    assert comparison["runs"] == {"tart": 4, "hppo": 4, "pdqn": 4}
+    results["maze-hard-hppo"] = result("hppo", 2)  # too few seeds: hppo left out, pdqn still compared
+    assert set(sweep_report.rliable_comparisons(results, "maze", cells, tmp_path)["probability_of_improvement"]) == {
+        "pdqn"}  # fmt: skip
+    del results["maze-easy-tart"]
+    assert "skipped" in sweep_report.rliable_comparisons(results, "maze", cells, tmp_path)
