@@ -288,20 +288,30 @@ class EnvPool:
             with contextlib.suppress(OSError):  # a dead worker: _wait sees its sentinel
                 worker.conn.send((command, payload))
         replies, dead = self._wait(list(range(len(self._workers))), self.timeout_s, command)
+        return replies, self._restart(dead)
+
+    def _restart(self, dead: list[int]) -> list[int]:
+        """Replace the dead workers by fresh ones (the class docstring's seeds); -> the env indices restarted."""
         restarted = []
         for index in dead:
             old = self._workers[index]
-            old.process.join(0.1)
-            old.conn.close()
+            self._retire(old)
             envs = range(old.first, old.first + old.count)
             # fresh envs need a seed; a new one per restart so that a restart does not replay the first episodes
             seeds = [self.seed + i + self.num_envs * (old.restarts + 1) for i in envs]
             self._workers[index] = self._start(old.first, old.count, seeds)
             self._workers[index].restarts = old.restarts + 1
             if self._wait([index], self.start_timeout_s, "restart")[1]:
-                raise RuntimeError(f"{self._describe(index)} died again while restarting; see its stderr")
+                raise RuntimeError(f"{self._describe(index)} died again while restarting{self._restart_hint}")
             restarted.extend(envs)
-        return replies, restarted
+        return restarted
+
+    _restart_hint = "; see its stderr"  # where a worker that died again left its reason
+
+    def _retire(self, worker: _Worker) -> None:
+        """Release a dead worker before its replacement starts: reap the process, close its pipe end."""
+        worker.process.join(0.1)
+        worker.conn.close()
 
     def _wait(self, indices: list[int], timeout_s: float, what: str) -> tuple[list, list[int]]:
         """Wait for one reply from each worker in `indices`. -> (replies by worker, None where dead; dead workers)."""

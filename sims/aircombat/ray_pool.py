@@ -152,18 +152,13 @@ class RayEnvPool(EnvPool):
         for i, reply in enumerate(replies):
             if reply is not None:
                 self._write_rows(self._workers[i], reply[2])
-        restarted = []
-        for index in dead:
-            old = self._workers[index]
-            old.process.terminate()
-            envs = range(old.first, old.first + old.count)
-            seeds = [self.seed + i + self.num_envs * (old.restarts + 1) for i in envs]
-            self._workers[index] = self._start(old.first, old.count, seeds)
-            self._workers[index].restarts = old.restarts + 1
-            if self._wait([index], self.start_timeout_s, "restart")[1]:
-                raise RuntimeError(f"{self._describe(index)} died again while restarting")
-            restarted.extend(envs)
+        restarted = self._restart(dead)
         return [None if r is None else r[:2] for r in replies], restarted
+
+    _restart_hint = ""  # an actor's stderr is in Ray's logs, not this process's
+
+    def _retire(self, worker: _Worker) -> None:
+        worker.process.terminate()  # make sure Ray does not keep the lost actor around
 
     def _gather(self, indices: list[int], refs: list, timeout_s: float, what: str) -> tuple[list, list[int]]:
         """ray.get of one call per actor in `indices`: (payloads by worker, None where dead; dead workers)."""
