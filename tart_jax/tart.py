@@ -18,6 +18,8 @@ Conditioning choices (the paper is silent):
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
@@ -148,9 +150,18 @@ def select_code(agent: Agent, params, z_window: jax.Array, option: jax.Array) ->
     return jax.lax.stop_gradient(codebook[index]).reshape(h.shape), index.reshape(option.shape)
 
 
+class Intervention(NamedTuple):
+    """What `act` is told to choose instead of the policy (experiments.modes' branches): per env, an option a_d and
+    a code index, each -1 where the policy chooses. A forced option the env's mask forbids is not forced (the
+    policy's own a_d stands), so an intervention never requests an option the env would refuse."""
+
+    option: jax.Array  # (B,) int32 a_d to take, -1: pi_d's
+    code: jax.Array  # (B,) int32 codebook index whose c_i pi_c receives as q, -1: Eq. (7)'s nearest code
+
+
 def act(
     agent: Agent, params, obs: dict, z_past: jax.Array, torso_state: jax.Array, episode_start: jax.Array,
-    key: jax.Array, deterministic: bool = False,
+    key: jax.Array, deterministic: bool = False, intervention: Intervention | None = None,
 ) -> dict:  # fmt: skip
     """One decision of every env, in the paper's inference order: a_d ~ pi_d(s), then q from h_t, then a_c.
 
@@ -161,6 +172,9 @@ def act(
             `initial_torso_state` before the first; width 0 without a GRU).
         episode_start: (B,) bool, obs is an episode's first: the history repeats its z (as in the loss).
         deterministic: argmax a_d and the squashed mean a_c (evaluation) instead of sampling.
+        intervention: forced options and codes (`Intervention`); None, the training path, forces nothing. A forced
+            code replaces q (and the reported index) only: a_d, pi_d's log-probability, z and the GRU state are the
+            policy's; pi_c and V_c read the forced c_i.
 
     Returns:
         dict with "z_window" (B, K, Z) (the current z last), "option" (B,) int32, "pre_tanh" (B, D) (the env's
@@ -177,7 +191,16 @@ def act(
     key_d, key_c = jax.random.split(key)
     option = jnp.argmax(discrete.logits, -1) if deterministic else discrete.sample(seed=key_d)
     option = option.astype(jnp.int32)
+    if intervention is not None:
+        mask = observations.action_mask(agent.spec, obs)
+        allowed = jnp.take_along_axis(mask, jnp.maximum(intervention.option, 0)[:, None], axis=-1)[:, 0]
+        option = jnp.where((intervention.option >= 0) & allowed, intervention.option, option).astype(jnp.int32)
     code, code_index = select_code(agent, params, z_window, option)
+    if intervention is not None and agent.config.use_vq:
+        forced = intervention.code >= 0
+        code = jnp.where(forced[:, None], agent.apply(params, method=Agent.codes)[jnp.maximum(intervention.code, 0)],
+                         code)  # fmt: skip
+        code_index = jnp.where(forced, intervention.code, code_index)
     continuous = continuous_policy(agent, params, x, option, code)
     pre_tanh = continuous.mean if deterministic else continuous.sample_pre_tanh(key_c)
     value_d, value_c = agent.apply(params, x, option, code, method=Agent.values)

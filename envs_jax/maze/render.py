@@ -14,6 +14,7 @@ from pathlib import Path
 
 import jax
 import jax.numpy as jnp
+import matplotlib
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.collections import LineCollection
@@ -310,3 +311,36 @@ def optimal_path(params: EnvParams, layout: int, start, goal) -> np.ndarray:
         cell = following
         cells.append(cell)
     return np.stack(np.divmod(np.asarray(cells), width), axis=-1)
+
+
+def render_branches(
+    walls: np.ndarray,
+    branches: list[tuple[str, np.ndarray, np.ndarray]],
+    origin: np.ndarray,
+    goal: np.ndarray,
+    *,
+    path_to_png: str | Path,
+    title: str = "",
+) -> Path:
+    """Paths that leave the same cell under different interventions (experiments.modes), one colour each.
+
+    branches: (legend label, path int[T + 1, 2] cells, options int[T] executed a_d) per branch; origin, goal int[2].
+    Each path is nudged by a small offset of its own so that branches sharing cells stay visible side by side.
+    """
+    walls = np.asarray(walls, bool)
+    figure, axes = _new_axes(walls, title)
+    axes.imshow(walls, cmap=ListedColormap(["white", WALL_COLOR]), vmin=0, vmax=1, interpolation="nearest")
+    for index, (label, path, options) in enumerate(branches):
+        nudge = 0.5 * (index / max(len(branches) - 1, 1) - 0.5)
+        xy = np.asarray(path)[:, ::-1].astype(np.float64) + nudge
+        color = matplotlib.colormaps["tab10" if len(branches) <= 10 else "tab20"](index % 20)
+        axes.plot(xy[:, 0], xy[:, 1], color=color, linewidth=1.8, marker="o", markersize=3, label=label, zorder=5)
+        for option, (_, marker, _) in OPTION_STYLES.items():
+            steps = np.flatnonzero(np.asarray(options) == option)
+            axes.scatter(xy[steps, 0], xy[steps, 1], marker=marker, s=60, color=color, edgecolor="black", zorder=7)
+    for label, marker, _ in OPTION_STYLES.values():  # legend entries for the activation markers
+        axes.scatter([], [], marker=marker, s=60, color="white", edgecolor="black", label=f"{label} activated")
+    _mark(axes, np.asarray(origin)[None], "branch point", "s", "tab:green", 220, zorder=8)
+    _mark(axes, np.asarray(goal)[None], "goal", "*", "tab:red", 320, zorder=8)
+    axes.legend(loc="upper center", bbox_to_anchor=(0.5, -0.02), ncol=4, fontsize=7, frameon=False)
+    return _save_atomically(figure, path_to_png)
