@@ -2,24 +2,30 @@
 
     python -m experiments.modes --run runs/maze-medium-tart
     python -m experiments.modes --run runs/table1-maze/maze-medium-tart runs/table1-maze/maze-medium-tart-no-nce
+    python -m experiments.modes --run runs/aircombat-easy-tart --states 16
 
-For each run directory (a maze run of the PPO family: TART, an ablation) and each seed's best checkpoint: play
-`--states` test episodes with the greedy policy and keep one state of each (a quarter of them the start state,
-the rest at a step drawn from [1, --max-branch-time]); from each state, branch:
+For each run directory (experiments.maze's or experiments.aircombat's, of the PPO family: TART, an ablation) and
+each seed's best checkpoint: play `--states` test episodes with the greedy policy and keep one state of each (a
+quarter of them the start state, the rest at a step drawn from [1, --max-branch-time]); from each state, branch:
 
-- **by option**: force a_d (NoOp, Penetration, Boost; only those the mask allows there) at the branch step;
+- **by option**: force a_d (maze: NoOp, Penetration, Boost; air combat: NoOp, missile, gun, countermeasure; only
+  those the mask allows there) at the branch step;
 - **by code**: force each codebook index at the branch step (and the next --code-steps - 1 steps), a_d the policy's;
 
 then let the greedy policy act for `--steps` steps. Branches share every random number (tart_jax/branching.py),
 so what differs between them is the intervention's doing. Two rollouts of the sampled policy with nothing forced
-give the floor that chance alone reaches, and --samples draws of pi_c at the branch step its noise.
+give the floor that chance alone reaches, and --samples draws of pi_c at the branch step its noise. A maze state
+branches by copying its pytree; a JSBSim flight cannot be copied, so each air-combat branch replays the episode's
+seed and actions to the branch point, checked bit for bit (experiments/modes_aircombat.py).
 The numbers (experiments/modes_metrics.py has their definitions): the multi-modality index, the share of states
-where two codes (options) end in different cells, the causal-dependency gap.
+where two codes (options) end differently (maze: in different cells; air combat: a kill against none, a launch
+against none, ...), the causal-dependency gap.
 
 Outputs in `<run>/modes/` (or `--out-dir/<run name>/`): modes.json (per seed and mean +- std across seeds, the
-settings), modes.npz (every branch's cells and actions), branches_codes_<i>.png and branches_options_<i>.png
-(the branches' paths on the layout, one colour per code / option, for the states whose branches end in the most
-different cells). Air-combat run directories are refused (JSBSim branching by replay is not built yet).
+settings), modes.npz (every branch's arrays), and for the states whose branches end most differently
+branches_codes_<i>.png and branches_options_<i>.png (maze: the paths on the layout, one colour per code /
+option; air combat: the 3-D tracks from the branch point with launches and countermeasures marked, and
+branches_*_<i>.acmi, every branch a separate set of Tacview objects).
 """
 
 from __future__ import annotations
@@ -35,7 +41,7 @@ import tyro
 
 import envs_jax.maze as maze
 from envs_jax.maze import render
-from experiments import checkpointing, config_layers, modes_metrics, reporting, seeds
+from experiments import checkpointing, config_layers, modes_aircombat, modes_metrics, reporting, seeds
 from experiments.config_layers import ConfigError
 from experiments.maze_config import ExperimentConfig, resolve
 from experiments.progress import Progress
@@ -53,13 +59,18 @@ class ModesConfig:
 
     run: tuple[Path, ...]  # run directories (experiments.maze's, with checkpoints)
     states: int = 64  # branch states per seed (test episodes, one state each)
-    max_branch_time: int = 40  # the non-start states lie at a step drawn uniformly from [1, max_branch_time]
-    steps: int = 16  # steps each branch is rolled out for after the branch point
+    # the non-start states lie at a step drawn uniformly from [1, max_branch_time] (None: maze 40, air combat 300
+    # agent steps = 30 s)
+    max_branch_time: int | None = None
+    steps: int | None = None  # steps each branch is rolled out for (None: maze 16, air combat 100 = 10 s)
     code_steps: int = 1  # steps the code is forced for (the branch step and the following code_steps - 1)
     samples: int = 64  # draws of a_c from pi_c at the branch step (the sampling spread)
     pictures: int = 3  # states drawn per kind of branch
-    seed: int = 0  # root of the states' keys (the same states for every run of the same difficulty)
+    seed: int = 0  # root of the states' keys (the same states for every run of the same difficulty / scenario)
     out_dir: Path | None = None  # None: each run's own <run>/modes/
+
+
+DOMAIN_DEFAULTS = {"maze": {"steps": 16, "max_branch_time": 40}, "aircombat": {"steps": 100, "max_branch_time": 300}}
 
 
 def check(config: ModesConfig) -> None:
@@ -69,24 +80,38 @@ def check(config: ModesConfig) -> None:
     config_layers.check_at_least(1, states=config.states, max_branch_time=config.max_branch_time, steps=config.steps,
                                  code_steps=config.code_steps, pictures=config.pictures)  # fmt: skip
     config_layers.check_at_least(2, samples=config.samples)
-    if config.code_steps > config.steps:
+    if config.steps is not None and config.code_steps > config.steps:
         raise ConfigError(f"code_steps ({config.code_steps}) must be <= steps ({config.steps})")
 
 
-def load_run(run_dir: Path) -> tuple[ExperimentConfig, dict]:
-    """(the run's resolved config, its best params per seed (seed axis first)) from config.json and checkpoints/."""
+def for_domain(config: ModesConfig, domain: str) -> ModesConfig:
+    """The config with the domain's defaults where steps or max_branch_time were left None."""
+    defaults = DOMAIN_DEFAULTS[domain]
+    config = dataclasses.replace(config, **{k: v for k, v in defaults.items() if getattr(config, k) is None})
+    if config.code_steps > config.steps:
+        raise ConfigError(f"code_steps ({config.code_steps}) must be <= steps ({config.steps})")
+    return config
+
+
+def read_saved(run_dir: Path) -> dict:
+    """A run directory's config.json, refused (ConfigError) where nothing can be branched: no config, an
+    off-policy baseline, no checkpoint."""
     path = Path(run_dir) / "config.json"
     if not path.exists():
         raise ConfigError(f"{path} does not exist: --run takes a run directory of experiments.maze")
     saved = config_layers.read_json(path)
-    if "scenario" in saved:
-        raise ConfigError(f"{run_dir} is an air-combat run: experiments.modes branches maze runs only (branching a "
-                          "JSBSim flight by replaying its seed and actions is not built yet)")  # fmt: skip
     if saved.get("algo") in OFF_POLICY_ALGORITHMS:
         raise ConfigError(f"{run_dir} is a {saved['algo']} run: experiments.modes needs a PPO-family run (TART, an "
                           "ablation, H-PPO)")  # fmt: skip
     if not checkpointing.has_checkpoints(Path(run_dir) / "checkpoints"):
         raise ConfigError(f"{run_dir}/checkpoints holds no checkpoint: nothing trained to branch")
+    return saved
+
+
+def load_run(run_dir: Path, saved: dict) -> tuple[ExperimentConfig, dict]:
+    """(the maze run's resolved config, its best params per seed (seed axis first)) from config.json and
+    checkpoints/."""
+    path = Path(run_dir) / "config.json"
     fields = {name: value for name, value in saved.items() if name not in ("train", "offpolicy")}
     try:
         config = ExperimentConfig(**fields, train=TrainConfig(**saved["train"]),
@@ -131,14 +156,14 @@ def branch_times(config: ModesConfig, key: jax.Array) -> np.ndarray:
     return times
 
 
-def branch_seed(config: ModesConfig, run: ExperimentConfig, branchers, params) -> dict:
-    """One seed's branches from the same states (config.seed's): numpy arrays for modes_metrics and the pictures."""
+def branch_seed(config: ModesConfig, run: ExperimentConfig, branchers, params, times: np.ndarray) -> dict:
+    """One seed's branches from the same states (config.seed's episodes, branched at `times`): numpy arrays for
+    modes_metrics and the pictures."""
     env, _, (collect, greedy, sampled, sampled_step) = branchers
     train, num = run.train, config.states
-    key = jax.random.PRNGKey(config.seed)
-    times_key, episodes_key = jax.random.split(key)
+    episodes_key = jax.random.fold_in(jax.random.PRNGKey(config.seed), 1)
     reset_keys, streams = branching.episode_keys(episodes_key, num)
-    point = collect(params, reset_keys, streams, jnp.asarray(branch_times(config, times_key)))
+    point = collect(params, reset_keys, streams, jnp.asarray(times))
     mask = np.asarray(point.obs["action_mask"])
     num_options, num_codes = env.num_actions, (train.num_codes if train.use_vq else 0)
 
@@ -201,47 +226,70 @@ ROWS = (
     ("multimodality_index", "a_c spread across used codes / pi_c's sampling spread"),
     ("action_spread_codes", "a_c spread across used codes at the branch step"),
     ("sampling_spread", "a_c spread of pi_c's own samples (code fixed)"),
-    ("outcome_share_codes", "share of states where two used codes end in different cells"),
-    ("distinct_cells_codes", "distinct end cells across used codes"),
+    ("outcome_share_codes", "share of states where two used codes end differently (maze: cells)"),
+    ("distinct_cells_codes", "distinct ends across used codes"),
     ("multimodality_index_all_codes", "the index over all codes, used or not"),
+    ("end_position_spread_codes_m", "air combat: spread of the ownship's end positions across used codes (m)"),
+    ("end_position_spread_options_m", "the same across allowed options (m)"),
+    ("end_position_spread_floor_m", "the same between two sampled rollouts, nothing forced (m)"),
     ("outcome_share_codes_all_codes", "the outcome share over all codes"),
-    ("outcome_share_options", "share of states (>= 2 options allowed) where two options end apart"),
-    ("outcome_share_floor", "share where two sampled rollouts, nothing forced, end apart"),
+    ("outcome_share_options", "share of states (>= 2 options allowed) where two options end differently"),
+    ("outcome_share_floor", "share where two sampled rollouts, nothing forced, end differently"),
     ("causal_gap_options", "mean L2 distance of the next K a_c between option branches"),
     ("causal_gap_codes", "the same between code branches"),
     ("resampling_distance", "the same between two sampled rollouts, nothing forced"),
 )
 
 
-def analyze(config: ModesConfig, run_dir: Path) -> dict:
-    """Branch every seed of one run; write its outputs; returns its summary (also modes.json)."""
-    began = time.perf_counter()
-    run, best_params = load_run(run_dir)
-    out_dir = (Path(config.out_dir) / Path(run_dir).name) if config.out_dir else Path(run_dir) / "modes"
-    out_dir.mkdir(parents=True, exist_ok=True)
+def branch_maze_run(config: ModesConfig, run_dir: Path, saved: dict, out_dir: Path, times: np.ndarray):
+    """(per-seed numbers, arrays for modes.npz, pictures) of a maze run."""
+    run, best_params = load_run(run_dir, saved)
     branchers = make_branchers(config, run)
     walls = np.asarray(branchers[1].walls)
-    per_seed, arrays = [], {}
+    per_seed, arrays, pictures = [], {}, []
     for index in range(run.seeds):
         params = jax.tree.map(lambda leaf, i=index: leaf[i], best_params)
-        branches = branch_seed(config, run, branchers, params)
+        branches = branch_seed(config, run, branchers, params, times)
         per_seed.append(modes_metrics.seed_metrics(branches, branches["used_codes"]))
         arrays |= {f"seed{index}_{name}": value for name, value in branches.items()}
         if index == 0:
             pictures = draw(config, run, branches, walls, out_dir)
+    return per_seed, arrays, pictures
+
+
+def analyze(config: ModesConfig, run_dir: Path) -> dict:
+    """Branch every seed of one run (maze or air combat); write its outputs; returns its summary (modes.json)."""
+    began = time.perf_counter()
+    saved = read_saved(run_dir)
+    domain = "aircombat" if "scenario" in saved else "maze"
+    config = for_domain(config, domain)
+    out_dir = (Path(config.out_dir) / Path(run_dir).name) if config.out_dir else Path(run_dir) / "modes"
+    out_dir.mkdir(parents=True, exist_ok=True)
+    times = branch_times(config, jax.random.PRNGKey(config.seed))
+    if domain == "aircombat":
+        per_seed, arrays, pictures = modes_aircombat.branch_run(config, run_dir, saved, out_dir, times)
+    else:
+        per_seed, arrays, pictures = branch_maze_run(config, run_dir, saved, out_dir, times)
     names = [name for name, _ in ROWS if name in per_seed[0]]
     summary = {
-        "run": str(run_dir), "algo": run.algo, "difficulty": run.difficulty, "seeds": run.seeds,
+        "run": str(run_dir), "domain": domain, "algo": saved["algo"],
+        "scenario": saved.get("scenario", saved.get("difficulty")), "seeds": len(per_seed),
         "settings": {k: (str(v) if isinstance(v, Path) else v) for k, v in dataclasses.asdict(config).items()
                      if k not in ("run", "out_dir")},
         "mean": {name: modes_metrics.nanmean([m[name] for m in per_seed]) for name in names},
-        "std": {name: float(np.nanstd([m[name] for m in per_seed])) for name in names},
+        "std": {name: nanstd([m[name] for m in per_seed]) for name in names},
         "per_seed": per_seed, "pictures": [str(path) for path in pictures],
         "seconds": time.perf_counter() - began,
     }  # fmt: skip
     reporting.write_npz(arrays, out_dir / "modes.npz")
     reporting.write_json(summary, out_dir / "modes.json")
     return summary
+
+
+def nanstd(values: list[float]) -> float:
+    """The standard deviation of the finite values (NaN when there is none, without numpy's warning)."""
+    finite = np.asarray(values, np.float64)[np.isfinite(np.asarray(values, np.float64))]
+    return float(finite.std()) if finite.size else float("nan")
 
 
 def draw(config: ModesConfig, run: ExperimentConfig, branches: dict, walls: np.ndarray, out_dir: Path) -> list[Path]:

@@ -17,7 +17,7 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from tart_jax import ppo, tart
+from tart_jax import evaluate, ppo, tart
 from tart_jax.config import TrainConfig
 
 
@@ -51,10 +51,8 @@ def make_policy_step(config: TrainConfig, env, env_params, deterministic: bool):
         split = jax.vmap(jax.random.split)(keys)
         act_keys, env_keys = split[:, 0], split[:, 1]
         z_past, torso_state = point.memory
-        # one key per env keeps each env's draws independent of the batch it is computed in
-        decision = jax.vmap(
-            lambda obs, z, h, start, k, forced: _act_one(agent, params, obs, z, h, start, k, deterministic, forced)
-        )(point.obs, z_past, torso_state, point.episode_start, act_keys, intervention)
+        decision = act_each(agent, params, point.obs, z_past, torso_state, point.episode_start, act_keys,
+                            deterministic, intervention)  # fmt: skip
         action = (decision["option"], decision["continuous"])
         obs, env_state, reward, terminated, truncated, _ = step_env(env_keys, point.env_state, action, env_params)
         done = terminated | truncated
@@ -75,12 +73,18 @@ def make_policy_step(config: TrainConfig, env, env_params, deterministic: bool):
     return step
 
 
-def _act_one(agent, params, obs, z_past, torso_state, episode_start, key, deterministic, forced):
-    """tart.act for one env (its own key), with the batch axis tart.act expects added and removed."""
-    batch = lambda x: None if x is None else jax.tree.map(lambda leaf: leaf[None], x)  # noqa: E731
-    decision = tart.act(agent, params, batch(obs), z_past[None], torso_state[None], episode_start[None], key,
-                        deterministic, batch(forced))  # fmt: skip
-    return jax.tree.map(lambda leaf: leaf[0], decision)
+def act_each(agent, params, obs, z_past, torso_state, episode_start, keys, deterministic: bool,
+             intervention: tart.Intervention | None = None) -> dict:  # fmt: skip
+    """`tart.act` of B envs, each with its own key (keys (B,)): an env's draws do not depend on the batch it is
+    computed in, so branches that share a key stream draw the same numbers whatever else is batched with them."""
+
+    def one(obs, z_past, torso_state, episode_start, key, forced):
+        batch = lambda x: None if x is None else jax.tree.map(lambda leaf: leaf[None], x)  # noqa: E731
+        decision = tart.act(agent, params, batch(obs), z_past[None], torso_state[None], episode_start[None], key,
+                            deterministic, batch(forced))  # fmt: skip
+        return jax.tree.map(lambda leaf: leaf[0], decision)
+
+    return jax.vmap(one)(obs, z_past, torso_state, episode_start, keys, intervention)
 
 
 def _rows(mask: jax.Array, x: jax.Array) -> jax.Array:
@@ -105,7 +109,7 @@ def make_collect(config: TrainConfig, env, env_params, num_envs: int, max_time: 
 
     def collect(params, reset_keys, streams, branch_times):
         obs, env_state = reset(reset_keys, env_params)
-        z_past, torso_state = _initial_memory(config, num_envs)
+        z_past, torso_state = evaluate.tart_memory(config, num_envs)
         start = BranchPoint(obs, env_state, (z_past, torso_state), jnp.ones(num_envs, bool), streams,
                             jnp.zeros(num_envs, jnp.int32), jnp.ones(num_envs, bool))  # fmt: skip
 
@@ -118,11 +122,6 @@ def make_collect(config: TrainConfig, env, env_params, num_envs: int, max_time: 
         return point
 
     return collect
-
-
-def _initial_memory(config: TrainConfig, num_envs: int):
-    return (jnp.zeros((num_envs, config.history_len - 1, config.state_dim)),
-            tart.initial_torso_state(config, num_envs))  # fmt: skip
 
 
 def make_rollout(config: TrainConfig, env, env_params, num_steps: int, record: Callable, deterministic: bool = True):

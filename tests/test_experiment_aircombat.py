@@ -245,3 +245,21 @@ def test_tart_learns_to_win_faster_than_the_untrained_policy_on_a_short_easy(tmp
     message = f"untrained {np.round(untrained, 3).tolist()}, trained {trained.round(3).tolist()}"
     print(message)
     assert trained.mean() >= np.mean(untrained) + 0.03, message  # 2 of 64 episodes per seed above it
+
+
+@pytest.mark.timeout(600)
+def test_experiments_modes_branches_the_tiny_run_by_replay(reference, tmp_path):
+    from experiments import modes
+
+    out_dir, _, _ = reference
+    config = modes.ModesConfig(run=(out_dir / "reference",), states=2, max_branch_time=6, steps=4, samples=4,
+                               pictures=1, out_dir=tmp_path)  # fmt: skip
+    (summary,) = modes.run(config)
+    assert summary["domain"] == "aircombat" and summary["scenario"] == "easy" and summary["seeds"] == 2
+    assert summary["mean"]["states"] == 2 and summary["settings"]["steps"] == 4
+    for name in ("multimodality_index", "outcome_share_codes", "outcome_share_floor", "end_position_spread_codes_m"):
+        assert np.isfinite(summary["mean"][name]), name
+    written = {path.name for path in (tmp_path / "reference").iterdir()}
+    assert {"modes.json", "modes.npz", "branches_codes_0.png", "branches_codes_0.acmi"} <= written
+    acmi = (tmp_path / "reference" / "branches_codes_0.acmi").read_text()
+    assert acmi.count("Pilot=code ") == 2 * summary["per_seed"][0]["codes_used"]  # each used code: two aircraft

@@ -159,16 +159,15 @@ def test_the_command_writes_its_pictures_and_numbers_and_repeats_them(tiny_run, 
 
 def test_runs_it_cannot_branch_are_refused_naming_the_problem(tmp_path, tiny_run):
     with pytest.raises(ConfigError, match="does not exist"):
-        modes.load_run(tmp_path)
-    (tmp_path / "config.json").write_text(json.dumps({"algo": "tart", "scenario": "easy"}))
-    with pytest.raises(ConfigError, match="air-combat run"):
-        modes.load_run(tmp_path)
+        modes.read_saved(tmp_path)
     (tmp_path / "config.json").write_text(json.dumps({"algo": "pdqn"}))
     with pytest.raises(ConfigError, match="PPO-family"):
-        modes.load_run(tmp_path)
+        modes.read_saved(tmp_path)
     saved = json.loads((tiny_run / "config.json").read_text())
     (tmp_path / "config.json").write_text(json.dumps(saved))
     with pytest.raises(ConfigError, match="holds no checkpoint"):
-        modes.load_run(tmp_path)
+        modes.read_saved(tmp_path)
     with pytest.raises(ConfigError, match="code_steps"):
         modes.check(modes.ModesConfig(run=(tmp_path,), steps=2, code_steps=3))
+    with pytest.raises(ConfigError, match="code_steps"):  # against the domain's default steps
+        modes.for_domain(modes.ModesConfig(run=(tmp_path,), code_steps=17), "maze")

@@ -125,7 +125,7 @@ def record_episode(env, policy: Callable, seed: int, max_steps: int | None = Non
     return recorder.frames, recorder.episode
 
 
-def _atomic_write(path: str | Path, write: Callable) -> Path:
+def atomic_write(path: str | Path, write: Callable) -> Path:
     """Call `write(binary_file)` on a temporary file beside `path`, then rename it onto `path`.
 
     Readers never see half a file. (experiments/reporting.py has the same helper, but sims/ must not depend
@@ -159,7 +159,7 @@ def _atomic_write(path: str | Path, write: Callable) -> Path:
 # ---------------------------------------------------------------------------------------------------------
 
 
-def _number(value: float, decimals: int) -> str:
+def acmi_number(value: float, decimals: int) -> str:
     """Fixed-point text without trailing zeros (the format allows any decimal number; this keeps files small)."""
     text = f"{value:.{decimals}f}".rstrip("0").rstrip(".")
     return "0" if text in ("", "-0") else text
@@ -173,12 +173,12 @@ def _transform(position_m: np.ndarray, roll_rad: float, pitch_rad: float, yaw_ra
     """`T=` value: longitude/latitude as offsets from the origin (ReferenceLongitude/Latitude), angles in degrees."""
     lat, lon, alt = neu_to_geodetic(position_m, origin)
     fields = (
-        _number(lon - origin.lon_deg, 7),  # 1e-7 deg is about 1 cm
-        _number(lat - origin.lat_deg, 7),
-        _number(alt, 2),
-        _number(math.degrees(roll_rad), 2),
-        _number(math.degrees(pitch_rad), 2),
-        _number(math.degrees(yaw_rad) % 360.0, 2),
+        acmi_number(lon - origin.lon_deg, 7),  # 1e-7 deg is about 1 cm
+        acmi_number(lat - origin.lat_deg, 7),
+        acmi_number(alt, 2),
+        acmi_number(math.degrees(roll_rad), 2),
+        acmi_number(math.degrees(pitch_rad), 2),
+        acmi_number(math.degrees(yaw_rad) % 360.0, 2),
     )
     return "T=" + "|".join(fields)
 
@@ -189,9 +189,8 @@ def _missile_attitude(velocity_mps: np.ndarray) -> tuple[float, float]:
     return math.atan2(up, math.hypot(north, east)), math.atan2(east, north)
 
 
-def acmi_lines(frames: list[dict], origin: Origin = DEFAULT_ORIGIN, title: str = "Air-combat episode") -> list[str]:
-    """The ACMI 2.1 text lines (no newlines) of an episode's frames; see `write_acmi`."""
-    lines = [
+def acmi_header(origin: Origin, title: str) -> list[str]:
+    return [
         "FileType=text/acmi/tacview",
         "FileVersion=2.1",
         f"0,ReferenceTime={REFERENCE_TIME}",
@@ -201,47 +200,68 @@ def acmi_lines(frames: list[dict], origin: Origin = DEFAULT_ORIGIN, title: str =
         "0,DataSource=JSBSim",
         "0,DataRecorder=sims.aircombat.replay",
     ]
-    introduced: set[int] = set()  # objects whose static properties are written
-    removed: set[int] = set()  # objects gone for good: lost aircraft, ended missiles
-    for frame in frames:
-        lines.append(f"#{_number(frame['time_s'], 4)}")
+
+
+class AcmiObjects:
+    """One episode's objects in an ACMI file: their ids (shifted by `offset`, so that several episodes share one
+    file), the name prefix, and which were introduced (static properties written) or removed for good."""
+
+    def __init__(self, offset: int = 0, label: str = ""):
+        self.offset, self.label = offset, label
+        self.introduced: set[int] = set()
+        self.removed: set[int] = set()
+
+    def frame_lines(self, frame: dict, origin: Origin) -> list[str]:
+        """The object lines of one frame (its time line excluded)."""
+        lines, prefix = [], f"{self.label} " if self.label else ""
+        aircraft_ids = {self.offset + ACMI_IDS[name] for name in AIRCRAFT}
         for name in AIRCRAFT:
-            aircraft, object_id = frame[name], ACMI_IDS[name]
-            if object_id in removed:
+            aircraft, object_id = frame[name], self.offset + ACMI_IDS[name]
+            if object_id in self.removed:
                 continue
             attitude = (aircraft["roll_rad"], aircraft["pitch_rad"], aircraft["heading_rad"])  # heading = yaw
             line = f"{object_id:x},{_transform(aircraft['position_m'], *attitude, origin)}"
-            line += f",TAS={_number(aircraft['airspeed_mps'], 1)}"
-            if object_id not in introduced:
+            line += f",TAS={acmi_number(aircraft['airspeed_mps'], 1)}"
+            if object_id not in self.introduced:
                 coalition = "Allies" if name == "ownship" else "Enemies"
-                line += f",Name=F-16,Type=Air+FixedWing,Color={COLORS[name]},Coalition={coalition},Pilot={name}"
-                introduced.add(object_id)
+                line += (f",Name=F-16,Type=Air+FixedWing,Color={COLORS[name]},Coalition={coalition},"
+                         f"Pilot={_escape(prefix + name)}")  # fmt: skip
+                self.introduced.add(object_id)
             lines.append(line)
             for side, option in frame.get("options", []):  # Tacview shows messages on the object's timeline
                 if side == name:
                     lines.append(f"0,Event=Message|{object_id:x}|{option}")
             if not aircraft["alive"]:  # last position where it was lost, then off the battlefield
-                lines += [f"0,Event=Destroyed|{object_id:x}|{name} lost", f"-{object_id:x}"]
-                removed.add(object_id)
+                lines += [f"0,Event=Destroyed|{object_id:x}|{_escape(prefix + name)} lost", f"-{object_id:x}"]
+                self.removed.add(object_id)
         for missile in frame["missiles"]:
-            object_id = MISSILE_ID_BASE + missile["id"]
-            if object_id in removed:
+            object_id = self.offset + MISSILE_ID_BASE + missile["id"]
+            if object_id in self.removed:
                 continue
             pitch, yaw = _missile_attitude(missile["velocity_mps"])
             line = f"{object_id:x},{_transform(missile['position_m'], 0.0, pitch, yaw, origin)}"
-            if object_id not in introduced:
-                launcher = missile["launcher"]
-                line += f",Name=AIM-120,Type=Weapon+Missile,Color={COLORS[launcher]},Parent={ACMI_IDS[launcher]:x}"
-                introduced.add(object_id)
+            if object_id not in self.introduced:
+                launcher = self.offset + ACMI_IDS[missile["launcher"]]
+                line += f",Name=AIM-120,Type=Weapon+Missile,Color={COLORS[missile['launcher']]},Parent={launcher:x}"
+                self.introduced.add(object_id)
             lines.append(line)
             if not missile["active"]:
                 lines += [f"0,Event=Message|{object_id:x}|{_escape(missile['result'])}", f"-{object_id:x}"]
-                removed.add(object_id)
+                self.removed.add(object_id)
         # a missile listed before but absent now has ended without a last report: remove it all the same
-        listed = {MISSILE_ID_BASE + missile["id"] for missile in frame["missiles"]}
-        for object_id in sorted(introduced - removed - listed - set(ACMI_IDS.values())):
+        listed = {self.offset + MISSILE_ID_BASE + missile["id"] for missile in frame["missiles"]}
+        for object_id in sorted(self.introduced - self.removed - listed - aircraft_ids):
             lines.append(f"-{object_id:x}")
-            removed.add(object_id)
+            self.removed.add(object_id)
+        return lines
+
+
+def acmi_lines(frames: list[dict], origin: Origin = DEFAULT_ORIGIN, title: str = "Air-combat episode") -> list[str]:
+    """The ACMI 2.1 text lines (no newlines) of an episode's frames; see `write_acmi`."""
+    lines, objects = acmi_header(origin, title), AcmiObjects()
+    for frame in frames:
+        lines.append(f"#{acmi_number(frame['time_s'], 4)}")
+        lines += objects.frame_lines(frame, origin)
     return lines
 
 
@@ -254,10 +274,10 @@ def write_acmi(
     Coordinates are offsets from `origin`, which must be the origin the env's NEU frame was built around.
     """
     text = "\n".join(acmi_lines(frames, origin, title)) + "\n"
-    return _atomic_write(path, lambda file: file.write(text.encode("utf-8")))
+    return atomic_write(path, lambda file: file.write(text.encode("utf-8")))
 
 
-def _track(frames: list[dict], name: str) -> np.ndarray:
+def aircraft_track(frames: list[dict], name: str) -> np.ndarray:
     """(T, 3) east/north/up km of one aircraft, up to and including the frame where it was lost."""
     points = []
     for frame in frames:
@@ -268,7 +288,7 @@ def _track(frames: list[dict], name: str) -> np.ndarray:
     return np.array(points).reshape(-1, 3)
 
 
-def _missile_tracks(frames: list[dict]) -> dict[int, tuple[str, np.ndarray]]:
+def missile_tracks(frames: list[dict]) -> dict[int, tuple[str, np.ndarray]]:
     """Missile id -> (launcher, (T, 3) east/north/up km while it flew, its last report included)."""
     tracks: dict[int, tuple[str, list]] = {}
     ended: set[int] = set()
@@ -303,7 +323,7 @@ def plot_tracks(
     axes = figure.add_subplot(projection="3d")
     everything = []
     for name in AIRCRAFT:
-        track, color = _track(frames, name), PLOT_COLORS[name]
+        track, color = aircraft_track(frames, name), PLOT_COLORS[name]
         if len(track) == 0:
             continue
         everything.append(track)
@@ -313,7 +333,7 @@ def plot_tracks(
         if not frames[len(track) - 1][name]["alive"]:
             axes.scatter(*track[-1], color="black", marker="X", s=120, zorder=10, label=f"{name} lost")
     labelled: set[str] = set()
-    for launcher, track in _missile_tracks(frames).values():
+    for launcher, track in missile_tracks(frames).values():
         everything.append(track)
         label = None if launcher in labelled else f"{launcher} missiles"
         labelled.add(launcher)
@@ -343,4 +363,4 @@ def plot_tracks(
         handles.append(Line2D([], [], color="grey", marker=marker, linestyle=""))
         labels.append(label)
     axes.legend(handles, labels, loc="upper left", fontsize=8)
-    return _atomic_write(path, lambda file: figure.savefig(file, format="png", dpi=dpi))
+    return atomic_write(path, lambda file: figure.savefig(file, format="png", dpi=dpi))
