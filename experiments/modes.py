@@ -5,14 +5,15 @@
     python -m experiments.modes --run runs/aircombat-easy-tart --states 16
 
 For each run directory (experiments.maze's or experiments.aircombat's, of the PPO family: TART, an ablation) and
-each seed's best checkpoint: play `--states` test episodes with the greedy policy and keep one state of each (a
+each seed's best checkpoint: play `--states` test episodes with the policy (`--policy`, sampled by default) and
+keep one state of each (a
 quarter of them the start state, the rest at a step drawn from [1, --max-branch-time]); from each state, branch:
 
 - **by option**: force a_d (maze: NoOp, Penetration, Boost; air combat: NoOp, missile, gun, countermeasure; only
   those the mask allows there) at the branch step;
 - **by code**: force each codebook index at the branch step (and the next --code-steps - 1 steps), a_d the policy's;
 
-then let the greedy policy act for `--steps` steps. Branches share every random number (tart_jax/branching.py),
+then let the policy act for `--steps` steps. Branches share every random number (tart_jax/branching.py),
 so what differs between them is the intervention's doing. Two rollouts of the sampled policy with nothing forced
 give the floor that chance alone reaches, and --samples draws of pi_c at the branch step its noise. A maze state
 branches by copying its pytree; a JSBSim flight cannot be copied, so each air-combat branch replays the episode's
@@ -33,6 +34,7 @@ from __future__ import annotations
 import dataclasses
 import time
 from pathlib import Path
+from typing import Literal
 
 import jax
 import jax.numpy as jnp
@@ -64,6 +66,10 @@ class ModesConfig:
     max_branch_time: int | None = None
     steps: int | None = None  # steps each branch is rolled out for (None: maze 16, air combat 100 = 10 s)
     code_steps: int = 1  # steps the code is forced for (the branch step and the following code_steps - 1)
+    # the policy that plays the test episodes and the branches: sampled (experiments.maze's evaluation default:
+    # a greedy maze policy that heads into a wall sees the same observation again and stays there to the horizon)
+    # or greedy. Sampled branches share their random numbers, so forcing nothing replays the original
+    policy: Literal["sample", "greedy"] = "sample"
     samples: int = 64  # draws of a_c from pi_c at the branch step (the sampling spread)
     pictures: int = 3  # states drawn per kind of branch
     seed: int = 0  # root of the states' keys (the same states for every run of the same difficulty / scenario)
@@ -138,14 +144,14 @@ def record(env_state) -> dict:
 
 
 def make_branchers(config: ModesConfig, run: ExperimentConfig):
-    """Jitted (collect, greedy rollout, sampled rollout, one sampled step) on the run's test layouts."""
+    """Jitted (collect, branch rollout, sampled rollout, one sampled step) on the run's test layouts."""
     env, params = maze.make(run.difficulty, split="test")
-    train = run.train
-    collect = branching.make_collect(train, env, params, config.states, config.max_branch_time)
-    greedy = branching.make_rollout(train, env, params, config.steps, record)
+    train, greedy = run.train, config.policy == "greedy"
+    collect = branching.make_collect(train, env, params, config.states, config.max_branch_time, greedy)
+    branch = branching.make_rollout(train, env, params, config.steps, record, deterministic=greedy)
     sampled = branching.make_rollout(train, env, params, config.steps, record, deterministic=False)
     sampled_step = branching.make_rollout(train, env, params, 1, record, deterministic=False)
-    rollouts = [jax.jit(rollout, static_argnums=(3, 4)) for rollout in (greedy, sampled, sampled_step)]
+    rollouts = [jax.jit(rollout, static_argnums=(3, 4)) for rollout in (branch, sampled, sampled_step)]
     return env, params, (jax.jit(collect), *rollouts)
 
 
@@ -159,7 +165,7 @@ def branch_times(config: ModesConfig, key: jax.Array) -> np.ndarray:
 def branch_seed(config: ModesConfig, run: ExperimentConfig, branchers, params, times: np.ndarray) -> dict:
     """One seed's branches from the same states (config.seed's episodes, branched at `times`): numpy arrays for
     modes_metrics and the pictures."""
-    env, _, (collect, greedy, sampled, sampled_step) = branchers
+    env, _, (collect, branch, sampled, sampled_step) = branchers
     train, num = run.train, config.states
     episodes_key = jax.random.fold_in(jax.random.PRNGKey(config.seed), 1)
     reset_keys, streams = branching.episode_keys(episodes_key, num)
@@ -167,12 +173,12 @@ def branch_seed(config: ModesConfig, run: ExperimentConfig, branchers, params, t
     mask = np.asarray(point.obs["action_mask"])
     num_options, num_codes = env.num_actions, (train.num_codes if train.use_vq else 0)
 
-    # the greedy branches of every state at once: [own, option 0..A-1, code 0..M-1] per state
+    # the branches of every state at once: [own, option 0..A-1, code 0..M-1] per state, on one key stream
     per_state = 1 + num_options + num_codes
     option = np.concatenate([[-1], np.arange(num_options), np.full(num_codes, -1)]).astype(np.int32)
     code = np.concatenate([np.full(1 + num_options, -1), np.arange(num_codes)]).astype(np.int32)
     intervention = tart.Intervention(jnp.asarray(np.tile(option, num)), jnp.asarray(np.tile(code, num)))
-    out = jax.device_get(greedy(params, branching.repeat_points(point, per_state), intervention, 1, config.code_steps))
+    out = jax.device_get(branch(params, branching.repeat_points(point, per_state), intervention, 1, config.code_steps))
     shaped = jax.tree.map(lambda x: np.swapaxes(x.reshape((x.shape[0], num, per_state, *x.shape[2:])), 0, 1), out)
 
     def branches(rows: slice, prefix: str) -> dict:  # (N, R, ...) of the branches in `rows`
@@ -308,7 +314,7 @@ def draw(config: ModesConfig, run: ExperimentConfig, branches: dict, walls: np.n
             used = branches[f"{kind[:-1]}_options_used"][state]
             drawn = [(labels[r], paths[r], render.executed_options(used[r])) for r in np.flatnonzero(chosen[state])]
             title = (f"{run.name}: {kind} forced at step {int(branches['time'][state])} of a test episode "
-                     f"(layout {int(branches['layout'][state])}), then {config.steps} greedy steps: "
+                     f"(layout {int(branches['layout'][state])}), then {config.steps} {config.policy}d steps: "
                      f"{int(distinct[state])} different end cells")  # fmt: skip
             written.append(render.render_branches(
                 walls[int(branches["layout"][state])], drawn, paths[0, 0], branches["goal"][state],

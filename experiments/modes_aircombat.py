@@ -1,7 +1,7 @@
 """The air-combat half of experiments.modes: JSBSim cannot copy a flight in place, so a branch replays it.
 
 For test episode i (the seed experiments.aircombat's test pool gives env i: `evaluation_seed(TEST_POOL) + i`) the
-greedy policy flies one in-process `AirCombatEnv` up to the branch time, recording its actions, observations,
+policy (`--policy`) flies one in-process `AirCombatEnv` up to the branch time, recording its actions, observations,
 masks, memory and a fingerprint of the state (both aircraft's positions, velocities, attitudes and airspeeds and
 every missile's position and velocity, as info reports them). Then one fresh env per branch is reset with the
 same seed and replays the recorded actions (the env is bitwise repeatable for a seed: Aircraft.rebuild), each
@@ -95,7 +95,7 @@ def replay_to(env: AirCombatEnv, seed: int, actions: list, expected: np.ndarray 
 
 
 class Flight:
-    """The greedy policy's batched decisions (jitted once per batch size) for one seed's params."""
+    """The policy's batched decisions (jitted once per batch size and mode) for one seed's params."""
 
     def __init__(self, agent, params, config: AirCombatConfig):
         self.agent, self.params, self.config = agent, params, config
@@ -107,14 +107,22 @@ class Flight:
                                           keys, deterministic, intervention))  # fmt: skip
 
 
-def fly_to_branch(flight: Flight, env: AirCombatEnv, seed: int, branch_time: int):
-    """The greedy policy from reset to `branch_time`: (actions, obs dict there, memory there, fingerprint there,
-    still flying there)."""
+def step_key(seed: int, step: int, row: int | None = None) -> jax.Array:
+    """The key of step `step` of test episode `seed`: one stream for the episode and all its branches (row None),
+    streams of their own for the floor's rollouts (row 0, 1)."""
+    root = jax.random.PRNGKey(seed)
+    return jax.random.fold_in(root if row is None else jax.random.fold_in(jax.random.fold_in(root, 2**20), row), step)
+
+
+def fly_to_branch(flight: Flight, env: AirCombatEnv, seed: int, branch_time: int, greedy: bool = True):
+    """The policy (`greedy`, or sampled with step t's key `step_key(seed, t)`) from reset to `branch_time`: (actions,
+    obs dict there, memory there, fingerprint there, still flying there)."""
     obs, info = env.reset(seed=seed)
     memory = jax.device_get(evaluation.tart_memory(flight.config.train, 1))
-    actions, start, keys = [], True, jax.random.split(jax.random.PRNGKey(seed), 1)
-    for _ in range(branch_time):
-        decision = flight.act([policy_obs(obs, info)], memory, keys, True, branching.no_intervention(1), [start])
+    actions, start = [], True
+    for step in range(branch_time):
+        keys = step_key(seed, step)[None]
+        decision = flight.act([policy_obs(obs, info)], memory, keys, greedy, branching.no_intervention(1), [start])
         action = (int(decision["option"][0]), np.asarray(decision["continuous"][0], np.float64))
         memory, start = (decision["z_window"][:, 1:], decision["torso_state"]), False
         actions.append(action)
@@ -135,17 +143,19 @@ def branch_state(flight: Flight, envs: list[AirCombatEnv], seed: int, branch_tim
     """Every branch of one state (None where the episode ended before the branch time): arrays for
     modes_metrics.seed_metrics of one state (no state axis) and each branch's frames for the pictures.
 
-    Branches: [the policy's own, option 0..A-1, code 0..M-1] greedy, then 2 sampled with nothing forced; the first
-    A + M + 1 compute in one batch, the 2 in another, every step (ended branches ride along, their outputs unused).
+    Branches: [the policy's own, option 0..A-1, code 0..M-1] on the episode's key stream, then 2 sampled with
+    nothing forced on streams of their own; the first A + M + 1 compute in one batch, the 2 in another, every step
+    (ended branches ride along, their outputs unused).
     """
     train = flight.config.train
-    actions, obs, memory, expected, alive = fly_to_branch(flight, envs[0], seed, branch_time)
+    greedy = settings.policy == "greedy"
+    actions, obs, memory, expected, alive = fly_to_branch(flight, envs[0], seed, branch_time, greedy)
     if not alive:
         return None
     num_options, num_codes = len(OPTION_NAMES), (train.num_codes if train.use_vq else 0)
     options = [-1, *range(num_options), *[-1] * num_codes, -1, -1]
     codes = [-1, *[-1] * num_options, *range(num_codes), -1, -1]
-    greedy_rows = np.arange(1 + num_options + num_codes)
+    branch_rows = np.arange(1 + num_options + num_codes)
     rows = len(options)
     states = [replay_to(env, seed, actions, expected) for env in envs[:rows]]
     observations = [policy_obs(o, i) for o, i in states]
@@ -160,18 +170,19 @@ def branch_state(flight: Flight, envs: list[AirCombatEnv], seed: int, branch_tim
         flying[:, step + 1] = flying[:, step]
         if not flying[:, step].any():
             break
-        for batch, deterministic in ((greedy_rows, True), (np.arange(len(greedy_rows), rows), False)):
+        for batch, floor in ((branch_rows, False), (np.arange(len(branch_rows), rows), True)):
             forced = tart.Intervention(
                 jnp.asarray([options[r] if step == 0 else -1 for r in batch], jnp.int32),
                 jnp.asarray([codes[r] if step < settings.code_steps else -1 for r in batch], jnp.int32),
             )
-            keys = jnp.stack([jax.random.fold_in(jax.random.fold_in(root, r), branch_time + step) for r in batch])
+            keys = jnp.stack([step_key(seed, branch_time + step, r - len(branch_rows) if floor else None)
+                              for r in batch])  # fmt: skip
             decision = flight.act([observations[r] for r in batch], tuple(m[batch] for m in memory), keys,
-                                  deterministic, forced, [branch_time + step == 0] * len(batch))  # fmt: skip
+                                  greedy and not floor, forced, [branch_time + step == 0] * len(batch))  # fmt: skip
             memory[0][batch], memory[1][batch] = decision["z_window"][:, 1:], decision["torso_state"]
-            if deterministic and flying[0, step]:  # the policy's own branch: its choices
+            if not floor and flying[0, step]:  # the policy's own branch: its choices
                 codes_chosen.append(int(decision["code_index"][0]))
-            if deterministic and step == 0:
+            if not floor and step == 0:
                 first = (int(decision["option"][0]), int(decision["code_index"][0]))
             for position, r in enumerate(batch):
                 if not flying[r, step]:
@@ -201,10 +212,10 @@ def branch_state(flight: Flight, envs: list[AirCombatEnv], seed: int, branch_tim
 
 
 def pi_c_samples(flight: Flight, obs: dict, memory, start: bool, first: tuple[int, int], num: int, key) -> np.ndarray:
-    """(num, D) a_c drawn from pi_c at the branch state with a_d and the code the greedy policy chose there."""
+    """(num, D) a_c drawn from pi_c at the branch state with a_d and the code the policy chose there."""
     forced = tart.Intervention(jnp.full(num, first[0], jnp.int32), jnp.full(num, first[1], jnp.int32))
     repeated = tuple(np.repeat(m, num, axis=0) for m in memory)
-    keys = jax.random.split(jax.random.fold_in(key, 2**20), num)
+    keys = jax.random.split(jax.random.fold_in(key, 2**21), num)
     return flight.act([obs] * num, repeated, keys, False, forced, [start] * num)["continuous"]
 
 
@@ -273,7 +284,7 @@ def draw(config, run: AirCombatConfig, states: list[dict | None], used: np.ndarr
             state = states[index]
             branches = [(labels[r], state["frames"][first + r]) for r in rows]
             title = (f"{run.name}: {kind} forced at step {state['time']} of test episode {index}, then "
-                     f"{config.steps} greedy steps: {-negative} different outcomes")  # fmt: skip
+                     f"{config.steps} {config.policy}d steps: {-negative} different outcomes")  # fmt: skip
             stem = out_dir / f"branches_{kind}_{rank}"
             written.append(branch_files.plot_branches(stem.with_suffix(".png"), branches, title=title))
             written.append(branch_files.write_branch_acmi(stem.with_suffix(".acmi"), branches, title=title))

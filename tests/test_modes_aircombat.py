@@ -59,7 +59,7 @@ def flight():
     return modes_aircombat.Flight(agent, params, config)
 
 
-SETTINGS = types.SimpleNamespace(steps=5, code_steps=1, samples=4, pictures=1)
+SETTINGS = types.SimpleNamespace(steps=5, code_steps=1, samples=4, pictures=1, policy="sample")
 
 
 @pytest.mark.timeout(300)
@@ -72,9 +72,11 @@ def test_branches_of_a_flight_state_and_forcing_nothing_continues_the_original(f
     assert state["option_actions"].shape == (4, k, 4) and state["code_actions"].shape == (16, k, 4)
     assert state["floor_end"].shape == (2, 4) and state["samples"].shape == (4, 4)
     assert len(state["frames"]) == 1 + 4 + 16 + 2 and all(len(f) == SETTINGS.steps + 1 for f in state["frames"])
-    # the policy's own branch (row 0) flies on as the unbranched flight does (batched decisions may round
-    # differently in the last bits from a single one, hence the tolerance)
-    *_, expected, alive = modes_aircombat.fly_to_branch(flight, AirCombatEnv(scenario), SEED, 6 + SETTINGS.steps)
+    # the policy's own branch (row 0) flies on as the unbranched flight does, drawing its numbers (batched
+    # decisions may round differently in the last bits from a single one, hence the tolerance)
+    *_, expected, alive = modes_aircombat.fly_to_branch(
+        flight, AirCombatEnv(scenario), SEED, 6 + SETTINGS.steps, greedy=False
+    )
     assert alive
     np.testing.assert_allclose(state["frames"][0][-1]["ownship"]["position_m"], expected[:3], rtol=1e-6)
     # the sampled a_c at the branch step spread, the greedy code branches share the branch state's first frame
