@@ -287,6 +287,16 @@ def read_json(path: Path) -> dict:
     return value
 
 
+def config_from_saved(cls, saved: dict, path: Path):
+    """`cls` (an experiment config) from a run's saved config.json dict; a ConfigError naming `path` where this
+    version cannot read it (a field added or removed since)."""
+    fields = {name: value for name, value in saved.items() if name not in SECTIONS}
+    try:
+        return cls(**fields, train=TrainConfig(**saved["train"]), offpolicy=OffPolicyConfig(**saved["offpolicy"]))
+    except (TypeError, KeyError) as error:
+        raise ConfigError(f"{path} is not a {cls.__name__} this version reads: {error}") from None
+
+
 def parse_with_preset(cls, presets: dict, preset_config: Callable, argv: list[str] | None, description: str):
     """--preset is read first and gives tyro the defaults that the other flags then override."""
     argv = sys.argv[1:] if argv is None else list(argv)

@@ -46,11 +46,9 @@ from envs_jax.maze import render
 from experiments import checkpointing, config_layers, modes_aircombat, modes_metrics, reporting, seeds
 from experiments.config_layers import ConfigError
 from experiments.maze_config import ExperimentConfig, resolve
-from experiments.progress import Progress
+from experiments.progress import restore_best_params
 from tart_jax import branching, ppo, tart
 from tart_jax.baselines import OFF_POLICY_ALGORITHMS
-from tart_jax.baselines.config import OffPolicyConfig
-from tart_jax.config import TrainConfig
 
 OPTION_NAMES = ("NoOp", "Penetration", "Boost")
 
@@ -59,7 +57,7 @@ OPTION_NAMES = ("NoOp", "Penetration", "Boost")
 class ModesConfig:
     """Which runs to branch and how."""
 
-    run: tuple[Path, ...]  # run directories (experiments.maze's, with checkpoints)
+    run: tuple[Path, ...]  # run directories (experiments.maze's or experiments.aircombat's, with checkpoints)
     states: int = 64  # branch states per seed (test episodes, one state each)
     # the non-start states lie at a step drawn uniformly from [1, max_branch_time] (None: maze 40, air combat 300
     # agent steps = 30 s)
@@ -104,7 +102,7 @@ def read_saved(run_dir: Path) -> dict:
     off-policy baseline, no checkpoint."""
     path = Path(run_dir) / "config.json"
     if not path.exists():
-        raise ConfigError(f"{path} does not exist: --run takes a run directory of experiments.maze")
+        raise ConfigError(f"{path} does not exist: --run takes a run directory of experiments.maze or .aircombat")
     saved = config_layers.read_json(path)
     if saved.get("algo") in OFF_POLICY_ALGORITHMS:
         raise ConfigError(f"{run_dir} is a {saved['algo']} run: experiments.modes needs a PPO-family run (TART, an "
@@ -117,25 +115,12 @@ def read_saved(run_dir: Path) -> dict:
 def load_run(run_dir: Path, saved: dict) -> tuple[ExperimentConfig, dict]:
     """(the maze run's resolved config, its best params per seed (seed axis first)) from config.json and
     checkpoints/."""
-    path = Path(run_dir) / "config.json"
-    fields = {name: value for name, value in saved.items() if name not in ("train", "offpolicy")}
-    try:
-        config = ExperimentConfig(**fields, train=TrainConfig(**saved["train"]),
-                                  offpolicy=OffPolicyConfig(**saved["offpolicy"]))  # fmt: skip
-    except (TypeError, KeyError) as error:
-        raise ConfigError(f"{path} is not an experiments.maze config this version reads: {error}") from None
+    config = config_layers.config_from_saved(ExperimentConfig, saved, Path(run_dir) / "config.json")
     config = resolve(dataclasses.replace(config, num_devices=1, layered=True))
     env, train_params = maze.make(config.difficulty, split="train")
     init, _ = ppo.make_train(config.train, env, train_params)
     template = jax.eval_shape(jax.vmap(init), seeds.seed_keys(config, 0))
-    checkpointer = checkpointing.Checkpointer(Path(run_dir) / "checkpoints")
-    try:
-        if checkpointer.latest_restorable_step() is None:
-            raise ConfigError(f"no checkpoint in {run_dir}/checkpoints restores")
-        progress, _ = Progress.restore(checkpointer, template)
-    finally:
-        checkpointer.close()
-    return config, progress.best_params
+    return config, restore_best_params(Path(run_dir) / "checkpoints", template)
 
 
 def record(env_state) -> dict:

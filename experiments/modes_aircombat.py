@@ -23,18 +23,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from experiments import checkpointing, modes_metrics
+from experiments import config_layers, modes_metrics
 from experiments.aircombat import TEST_POOL, make_session, target_scenario
 from experiments.aircombat_config import AirCombatConfig, resolve
-from experiments.config_layers import ConfigError
-from experiments.progress import Progress
+from experiments.progress import restore_best_params
 from sims.aircombat import replay
 from sims.aircombat.env import END_CAUSES, AirCombatEnv
 from sims.aircombat.host_env import ACTION_MASK, FEATURES, evaluation_seed, make_evaluation_env
 from tart_jax import branching, ppo, tart
 from tart_jax import evaluate as evaluation
-from tart_jax.baselines.config import OffPolicyConfig
-from tart_jax.config import TrainConfig
 
 OPTION_NAMES = ("NoOp", "missile", "gun", "countermeasure")
 OUTCOMES = ("", *END_CAUSES)  # "" = still flying at the branch's end
@@ -42,26 +39,14 @@ OUTCOMES = ("", *END_CAUSES)  # "" = still flying at the branch's end
 
 def load_run(run_dir: Path, saved: dict):
     """(resolved AirCombatConfig, best params per seed, Agent) of an experiments.aircombat run directory."""
-    fields = {name: value for name, value in saved.items() if name not in ("train", "offpolicy")}
-    try:
-        config = AirCombatConfig(**fields, train=TrainConfig(**saved["train"]),
-                                 offpolicy=OffPolicyConfig(**saved["offpolicy"]))  # fmt: skip
-    except (TypeError, KeyError) as error:
-        raise ConfigError(f"{run_dir}/config.json is not an experiments.aircombat config this version reads: "
-                          f"{error}") from None  # fmt: skip
+    config = config_layers.config_from_saved(AirCombatConfig, saved, Path(run_dir) / "config.json")
     config = resolve(dataclasses.replace(config, num_workers=0, layered=True))
     # the trainer's template needs its host env's size (every seed's envs); in-process, only the spec is read
     num_envs = config.seeds * config.train.num_envs
     with make_evaluation_env(target_scenario(config), num_envs, TEST_POOL, num_workers=0) as host_env:
         session = make_session(config, host_env)
-        checkpointer = checkpointing.Checkpointer(Path(run_dir) / "checkpoints")
-        try:
-            if checkpointer.latest_restorable_step() is None:
-                raise ConfigError(f"no checkpoint in {run_dir}/checkpoints restores")
-            progress, _ = Progress.restore(checkpointer, session.template())
-        finally:
-            checkpointer.close()
-        return config, progress.best_params, ppo.make_agent(config.train, host_env)
+        best_params = restore_best_params(Path(run_dir) / "checkpoints", session.template())
+        return config, best_params, ppo.make_agent(config.train, host_env)
 
 
 def fingerprint(info: dict) -> np.ndarray:

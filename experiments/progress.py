@@ -12,11 +12,13 @@ the policy trained longer).
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 
 import jax
 import numpy as np
 
 from experiments import checkpointing
+from experiments.config_layers import ConfigError
 
 
 class NonFiniteError(RuntimeError):
@@ -105,3 +107,16 @@ class Progress:
         best_params = checkpointing.unflatten(state_template.params, tree["best_params"], "checkpoint best_params")
         fields = ("curves", "evals", "eval_chunk", "best_score", "best_chunk")
         return cls(chunk=int(tree["chunk"]), best_params=best_params, **{name: tree[name] for name in fields}), state
+
+
+def restore_best_params(directory: Path, state_template):
+    """The best params per seed (seed axis first) of the newest checkpoint in `directory` that restores; a
+    ConfigError where none does."""
+    checkpointer = checkpointing.Checkpointer(directory)
+    try:
+        if checkpointer.latest_restorable_step() is None:
+            raise ConfigError(f"no checkpoint in {directory} restores")
+        progress, _ = Progress.restore(checkpointer, state_template)
+    finally:
+        checkpointer.close()
+    return progress.best_params

@@ -58,8 +58,7 @@ def make_policy_step(config: TrainConfig, env, env_params, deterministic: bool):
         done = terminated | truncated
         alive = point.alive & ~done
         # a finished episode's frame stays frozen: later steps of its branch are not part of it
-        frozen = jax.tree.map(lambda new, old: jnp.where(_rows(point.alive, new), new, old), env_state,
-                              point.env_state)  # fmt: skip
+        frozen = evaluate.where_rows(point.alive, env_state, point.env_state)
         carry = BranchPoint(
             obs=obs, env_state=frozen, memory=(decision["z_window"][:, 1:], decision["torso_state"]),
             episode_start=jnp.zeros_like(point.episode_start), stream=point.stream, time=point.time + 1, alive=alive,
@@ -87,10 +86,6 @@ def act_each(agent, params, obs, z_past, torso_state, episode_start, keys, deter
     return jax.vmap(one)(obs, z_past, torso_state, episode_start, keys, intervention)
 
 
-def _rows(mask: jax.Array, x: jax.Array) -> jax.Array:
-    return mask.reshape(mask.shape + (1,) * (x.ndim - 1))
-
-
 def no_intervention(num: int) -> tart.Intervention:
     """An `Intervention` of `num` envs that forces nothing."""
     none = jnp.full((num,), -1, jnp.int32)
@@ -116,7 +111,7 @@ def make_collect(config: TrainConfig, env, env_params, num_envs: int, max_time: 
         def body(point, _):
             advanced, _ = step(params, point, None)
             keep = point.time < branch_times  # envs past their branch time stay where they are
-            return jax.tree.map(lambda new, old: jnp.where(_rows(keep, new), new, old), advanced, point), None
+            return evaluate.where_rows(keep, advanced, point), None
 
         point, _ = jax.lax.scan(body, start, None, length=max_time)
         return point

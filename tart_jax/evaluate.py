@@ -110,8 +110,7 @@ def make_policy_evaluate(policy, policy_carry, env, env_params, num_envs: int, n
             first_end = done & active
             recorded = {name: jnp.where(first_end, info[name], recorded[name]) for name in metric_names}
             if record_paths:  # an env's frame stays frozen once its episode is over
-                frame = jax.tree.map(lambda new, old: jnp.where(_rows(active, new), new, old), path_frame(env_state),
-                                     carry[-1])  # fmt: skip
+                frame = where_rows(active, path_frame(env_state), carry[-1])
                 return (obs, env_state, memory, done, finished | done, recorded, counts, frame), frame
             return (obs, env_state, memory, done, finished | done, recorded, counts), None
 
@@ -142,7 +141,12 @@ def path_frame(env_state) -> dict:
             "options_used": env_state.options_used}  # fmt: skip
 
 
-def _rows(mask: jax.Array, x: jax.Array) -> jax.Array:
+def where_rows(mask: jax.Array, new, old):
+    """Leaf by leaf of two pytrees with leading axis (B,): new's rows where mask (B,) is True, else old's."""
+    return jax.tree.map(lambda a, b: jnp.where(broadcast_rows(mask, a), a, b), new, old)
+
+
+def broadcast_rows(mask: jax.Array, x: jax.Array) -> jax.Array:
     """(B,) mask broadcast against x (B, ...)."""
     return mask.reshape(mask.shape + (1,) * (x.ndim - 1))
 
