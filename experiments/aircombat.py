@@ -46,6 +46,7 @@ import numpy as np
 
 from experiments import checkpointing, config_layers, outputs, reporting, seeds
 from experiments.aircombat_config import PRESETS, AirCombatConfig, check_run_dir, preset_config, resolve
+from experiments.config_layers import ConfigError
 from experiments.progress import NonFiniteError, Progress, check_finite
 from sims.aircombat import scenarios
 from sims.aircombat.env import END_CAUSES
@@ -189,13 +190,20 @@ def evaluate_seeds(config: AirCombatConfig, session: HostSession, eval_env, para
     return summaries, result
 
 
-def run(config: AirCombatConfig) -> dict:
-    """Train, validate, checkpoint, test, replay and write every output; returns the summary (also summary.json)."""
+def run(config: AirCombatConfig, scenario: scenarios.ScenarioConfig | None = None, initial_params=None) -> dict:
+    """Train, validate, checkpoint, test, replay and write every output; returns the summary (also summary.json).
+
+    For experiments.opponent: `scenario` replaces config.scenario's for training (without a curriculum) and
+    evaluation (its max_steps must be the config's horizon); `initial_params` (every seed's params stacked, the
+    state's layout) replace a new run's initial params (a warm start; the optimizer starts fresh)."""
     began = time.perf_counter()
     config = resolve(config)
     run_dir = outputs.open_run_dir(config, check_run_dir)
     chunk_steps, num_chunks = outputs.chunking(config)
-    schedule = stages(config, num_chunks)
+    if scenario is not None and scenario.max_steps != target_scenario(config).max_steps:
+        raise ConfigError(f"run: the scenario's max_steps ({scenario.max_steps}) differs from the config's horizon")
+    schedule = stages(config, num_chunks) if scenario is None else [(0, scenario)]
+    evaluated = target_scenario(config) if scenario is None else scenario
     plan = ", ".join(f"{scenario.name} from chunk {first}" for first, scenario in schedule)
     print(f"{config.name}: {config.algo} on {config.scenario}, {config.seeds} seeds x {config.train.num_envs} envs "
           f"in one pool, {num_chunks} chunks of {chunk_steps:,} env steps per seed; training: {plan}")  # fmt: skip
@@ -205,7 +213,7 @@ def run(config: AirCombatConfig) -> dict:
         return make_host_env(scenario, total_envs, config.num_workers, seed=config.seed)
 
     def make_eval_env(pool: int, episodes: int):
-        return make_evaluation_env(target_scenario(config), config.seeds * episodes, pool, config.num_workers)
+        return make_evaluation_env(evaluated, config.seeds * episodes, pool, config.num_workers)
 
     checkpointer = checkpointing.Checkpointer(run_dir / "checkpoints")
     resuming = config.resume and checkpointer.latest_restorable_step() is not None
@@ -221,6 +229,8 @@ def run(config: AirCombatConfig) -> dict:
             if config.resume:
                 print(f"no checkpoint in {checkpointer.directory}: starting a new run")
             state = session.init(seeds.seed_keys(config, None))
+            if initial_params is not None:
+                state = state._replace(learner=state.learner.replace(params=initial_params))
             progress = Progress.start(jax.device_get(state.params))
         with make_eval_env(VALIDATION_POOL, config.eval_episodes) as val_env:
             train_chunks(config, session, host_env, val_env, schedule, checkpointer, progress, state, began, resuming)

@@ -29,7 +29,8 @@ class AirCombatConfig:
     """One air-combat experiment: several seeds of one algorithm on one scenario (paper Sec. IV-B)."""
 
     seeds: int = 5  # independent training runs; seed i uses PRNGKey(seed + i)
-    scenario: Literal["easy", "medium", "hard"] = "easy"  # the target scenario (paper Sec. IV-B.3)
+    # the target scenario (paper Sec. IV-B.3; hard-scripted: Hard against the scripted pursuer, not the learned one)
+    scenario: Literal["easy", "medium", "hard", "hard-scripted"] = "easy"
     algo: Algo = "tart"  # algorithm of Table I (sets train switches; the last four are off-policy baselines)
     total_steps: int | None = None  # env steps per seed (None: the preset's), rounded up to whole chunks
     preset: Literal["default", "paper", "tiny"] = "default"  # the defaults this config started from

@@ -26,7 +26,7 @@ from sims.aircombat.replay import EpisodeRecorder, plot_tracks, write_acmi
 
 @dataclasses.dataclass(frozen=True)
 class DemoConfig:
-    scenario: Literal["easy", "medium", "hard"] = "medium"  # paper Sec. IV-B.3
+    scenario: Literal["easy", "medium", "hard", "hard-scripted"] = "medium"  # paper Sec. IV-B.3
     ownship: Literal["pursuer", "reactive", "evader", "none"] = "pursuer"  # who flies the ownship
     seed: int = 0  # the episode's seed (start geometry)
     out_dir: Path = Path("runs/aircombat_demo")
@@ -53,7 +53,7 @@ def run(config: DemoConfig) -> dict:
         if terminated or truncated:
             break
     config.out_dir.mkdir(parents=True, exist_ok=True)
-    title = f"{config.scenario}: {config.ownship} ownship vs {env.scenario.opponent.name}, seed {config.seed}"
+    title = f"{config.scenario}: {config.ownship} ownship vs {env.scenario.opponent_name}, seed {config.seed}"
     write_acmi(config.out_dir / "replay.acmi", recorder.frames, title=title)
     plot_tracks(config.out_dir / "tracks.png", recorder.frames, title=title)
     summary = {"config": {k: str(v) for k, v in dataclasses.asdict(config).items()}, "episode": info["episode"],

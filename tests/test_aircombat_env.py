@@ -195,7 +195,7 @@ def test_easy_opponent_never_fires_and_an_armed_script_beats_it():
         assert won["success"] and won["tte"] < 1800 and won["spe"] == won["missiles_fired"] >= 1
 
 
-@pytest.mark.parametrize("scenario", ["medium", "hard"])
+@pytest.mark.parametrize("scenario", ["medium", "hard-scripted"])
 def test_medium_and_hard_opponents_fire_and_defend(scenario):
     env = AirCombatEnv(scenario)
     results = [episode(env, seed, scripted(seed=seed))["episode"] for seed in range(2)]
@@ -203,8 +203,8 @@ def test_medium_and_hard_opponents_fire_and_defend(scenario):
     assert sum(r["opponent_countermeasures_used"] for r in results) > 0
 
 
-def test_a_do_nothing_ownship_loses_to_hard():
-    env = AirCombatEnv("hard")
+def test_a_do_nothing_ownship_loses_to_the_scripted_pursuer():
+    env = AirCombatEnv("hard-scripted")
     results = [episode(env, seed)["episode"] for seed in range(5)]
     lost = [r for r in results if r["end_cause"].startswith("shot_down")]
     assert len(lost) >= 4

@@ -91,3 +91,15 @@ def recover(state: AircraftState, gains: AutopilotGains = AutopilotGains()) -> n
 
 def _throttle(state: AircraftState, speed_mps: float, gains: AutopilotGains) -> float:
     return _clip(0.5 + gains.throttle_per_speed * (speed_mps - state.true_airspeed_mps), 0.0, 1.0)
+
+
+def controls_from_action(a_c: np.ndarray) -> np.ndarray:
+    """(4,) a_c in [0, 1] -> (4,) FCS commands (aileron, elevator, rudder in [-1, 1]; throttle in [0, 1])."""
+    a0, a1, a2, a3 = (0.0 if v < 0.0 else 1.0 if v > 1.0 else float(v) for v in a_c)
+    return np.array([2 * a0 - 1, 2 * a1 - 1, 2 * a2 - 1, a3])
+
+
+def action_from_controls(controls: np.ndarray) -> np.ndarray:
+    """Inverse of `controls_from_action`: (4,) FCS commands -> (4,) float32 a_c in [0, 1]."""
+    c = np.asarray(controls, dtype=np.float64)
+    return np.clip([(c[0] + 1) / 2, (c[1] + 1) / 2, (c[2] + 1) / 2, c[3]], 0.0, 1.0).astype(np.float32)

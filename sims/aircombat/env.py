@@ -21,9 +21,10 @@ import numpy as np
 from sims.aircombat import observation as obs_mod
 from sims.aircombat import rewards, weapons
 from sims.aircombat.aircraft import Aircraft, AircraftState
+from sims.aircombat.autopilot import action_from_controls, controls_from_action  # noqa: F401 (the env's public API)
 from sims.aircombat.geometry import relative
 from sims.aircombat.missile import DEFEATED, HIT, Missile
-from sims.aircombat.opponents import PilotView, ScriptedPilot
+from sims.aircombat.opponents import PilotView, make_pilot
 from sims.aircombat.scenarios import ScenarioConfig, get_scenario
 
 OWNSHIP, OPPONENT = "ownship", "opponent"
@@ -32,18 +33,6 @@ END_CAUSES = (
     "opponent_shot_down_missile", "opponent_shot_down_gun", "opponent_crashed", "shot_down_missile", "shot_down_gun",
     "crashed_floor", "crashed_overload", "crashed_nonfinite", "collision", "mutual_loss", "timeout",
 )  # fmt: skip
-
-
-def controls_from_action(a_c: np.ndarray) -> np.ndarray:
-    """(4,) a_c in [0, 1] -> (4,) FCS commands (aileron, elevator, rudder in [-1, 1]; throttle in [0, 1])."""
-    a0, a1, a2, a3 = (0.0 if v < 0.0 else 1.0 if v > 1.0 else float(v) for v in a_c)
-    return np.array([2 * a0 - 1, 2 * a1 - 1, 2 * a2 - 1, a3])
-
-
-def action_from_controls(controls: np.ndarray) -> np.ndarray:
-    """Inverse of `controls_from_action`: (4,) FCS commands -> (4,) float32 a_c in [0, 1]."""
-    c = np.asarray(controls, dtype=np.float64)
-    return np.clip([(c[0] + 1) / 2, (c[1] + 1) / 2, (c[2] + 1) / 2, c[3]], 0.0, 1.0).astype(np.float32)
 
 
 class _Side:
@@ -89,7 +78,7 @@ class AirCombatEnv(gym.Env):
         cfg = self.scenario
         self._own = _Side(OWNSHIP, Aircraft(cfg.sim_hz, trim=cfg.trim))
         self._opp = _Side(OPPONENT, Aircraft(cfg.sim_hz, trim=cfg.trim))
-        self._pilot = ScriptedPilot(cfg.opponent)
+        self._pilot = make_pilot(cfg.opponent, cfg.opponent_policy, cfg.opponent_mix)
         self._dt = 1.0 / cfg.sim_hz
         self._agent_dt = 1.0 / cfg.agent_hz
         self._needs_reset = True
@@ -122,11 +111,7 @@ class AirCombatEnv(gym.Env):
         time_s = self._steps * self._agent_dt
 
         own_outcome = self._execute(own, opp, option, self._own_mask, self._own_threat, time_s, events)
-        opp_option, opp_controls = self._pilot.act(
-            PilotView(
-                opp.state, own.state, self._opp_rel, self._opp_mask, self._incoming(OPPONENT), time_s, cfg.floor_m
-            )
-        )
+        opp_option, opp_controls = self._pilot.act(self._view(OPPONENT, self._pilot.observes))
         self._execute(opp, own, opp_option, self._opp_mask, self._opp_threat, time_s, events)
 
         previous = (own.state, opp.state)
@@ -265,26 +250,32 @@ class AirCombatEnv(gym.Env):
         self._own_mask[0] = self._opp_mask[0] = True
 
     def pilot_view(self, side: str = OWNSHIP) -> PilotView:
-        """What a scripted pilot flying `side` ("ownship" or "opponent") would see now (see `ScriptedPilot`).
+        """What a pilot flying `side` ("ownship" or "opponent") would see now, its observation included (see
+        `opponents.ScriptedPilot`, `learned_pilot.LearnedPilot`).
 
         With `opponents.ScriptedPilot(...).act(env.pilot_view())` and `action_from_controls`, the ownship can be
         flown by the same scripts as the opponents (tests and baselines do).
         """
         if side not in (OWNSHIP, OPPONENT):
             raise ValueError(f"pilot_view side must be {OWNSHIP!r} or {OPPONENT!r}, got {side!r}")
+        return self._view(side, observe=True)
+
+    def _view(self, side: str, observe: bool) -> PilotView:
         me, other = (self._own, self._opp) if side == OWNSHIP else (self._opp, self._own)
         rel, mask = (self._own_rel, self._own_mask) if side == OWNSHIP else (self._opp_rel, self._opp_mask)
-        return PilotView(me.state, other.state, rel, mask.copy(), self._incoming(side),
-                         self._steps * self._agent_dt, self.scenario.floor_m)  # fmt: skip
+        return PilotView(me.state, other.state, rel, mask.copy(), self._incoming(side), self._steps * self._agent_dt,
+                         self.scenario.floor_m, self._observe(side) if observe else None)  # fmt: skip
 
     def _incoming(self, defender: str) -> Missile | None:
         position = (self._own if defender == OWNSHIP else self._opp).state.position_m
         return weapons.threatening_missile(self._missiles, defender, position, math.inf)
 
-    def _observe(self) -> np.ndarray:
-        own, opp = self._own, self._opp
-        in_flight = sum(m.active and m.launcher == OWNSHIP for m in self._missiles)
-        return obs_mod.observe(own.state, opp.state, self._own_rel, own.arsenal, opp.arsenal, self._incoming(OWNSHIP),
+    def _observe(self, side: str = OWNSHIP) -> np.ndarray:
+        """The observation from `side`'s seat (the opponent's: the same catalog with the aircraft swapped)."""
+        me, other = (self._own, self._opp) if side == OWNSHIP else (self._opp, self._own)
+        rel = self._own_rel if side == OWNSHIP else self._opp_rel
+        in_flight = sum(m.active and m.launcher == side for m in self._missiles)
+        return obs_mod.observe(me.state, other.state, rel, me.arsenal, other.arsenal, self._incoming(side),
                                in_flight, self._steps / self.scenario.max_steps)  # fmt: skip
 
     def _info(self, events: list[str]) -> dict:

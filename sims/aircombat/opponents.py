@@ -7,7 +7,11 @@ ownship's, because the env masks the pilot's option exactly like the agent's.
   envelope, defends against a missile inside 600 m and beams missiles inside 6 km.
 - PURSUER (Hard): aggressive lead pursuit at full afterburner, fires from any valid lock (14 km) every 5 s,
   guns, defends. A substitute for the paper's learned pursuer (He et al. 2023), whose weights are not
-  public; a learned one is a later issue.
+  public. Hard flies our own learned pursuer by default (`learned_pilot.LearnedPilot`, trained by
+  experiments.opponent); "hard-scripted" keeps this one.
+
+`make_pilot` builds the pilot a scenario names: a scripted one, a learned one, or a uniform mix of both kinds
+drawn per episode (`PilotMix`, experiments.opponent's fictitious self-play).
 """
 
 from __future__ import annotations
@@ -20,6 +24,7 @@ import numpy as np
 from sims.aircombat import autopilot as ap
 from sims.aircombat.aircraft import AircraftState
 from sims.aircombat.geometry import Relative, wrap_angle
+from sims.aircombat.learned_pilot import LearnedPilot
 from sims.aircombat.missile import Missile
 from sims.aircombat.weapons import DEFENSE, GUN, MISSILE, NOOP
 
@@ -69,10 +74,13 @@ class PilotView:
     incoming: Missile | None
     time_s: float
     floor_m: float
+    observation: np.ndarray | None = None  # the observation from `own`'s seat, filled for pilots that observe
 
 
 class ScriptedPilot:
     """Turns a `PilotView` into (option, FCS commands). Holds only the weave phase, reset per episode."""
+
+    observes = False  # reads the view's geometry, never its observation vector
 
     def __init__(self, config: PilotConfig):
         self.config = config
@@ -128,3 +136,39 @@ class ScriptedPilot:
     @staticmethod
     def _away(own: AircraftState, target: AircraftState) -> float:
         return math.atan2(own.position_m[1] - target.position_m[1], own.position_m[0] - target.position_m[0])
+
+
+class PilotMix:
+    """Several pilots, one drawn uniformly per episode at `reset` (LAG's self-play opponent sampling)."""
+
+    def __init__(self, pilots: list):
+        if not pilots:
+            raise ValueError("PilotMix needs at least one pilot")
+        self.pilots, self.current = list(pilots), pilots[0]
+        self.observes = any(getattr(pilot, "observes", False) for pilot in self.pilots)
+
+    def reset(self, rng: np.random.Generator) -> None:
+        self.current = self.pilots[int(rng.integers(len(self.pilots)))]
+        self.current.reset(rng)
+
+    def act(self, view: PilotView) -> tuple[int, np.ndarray]:
+        return self.current.act(view)
+
+
+def pilot_for(entry: str | PilotConfig):
+    """The pilot of one entry: a `PilotConfig` or a scripted pilot's name (`PILOTS`), or a learned pilot's .npz."""
+    if isinstance(entry, PilotConfig):
+        return ScriptedPilot(entry)
+    if entry in PILOTS:
+        return ScriptedPilot(PILOTS[entry])
+    if str(entry).endswith(".npz"):
+        return LearnedPilot(entry)
+    raise ValueError(f"unknown opponent {entry!r}: use one of {sorted(PILOTS)} or a learned pilot's .npz file")
+
+
+def make_pilot(opponent: PilotConfig, policy: str | None = None, mix: tuple[str, ...] = ()):
+    """The opponent of a scenario (`ScenarioConfig.opponent`, `.opponent_policy`, `.opponent_mix`): the mix if
+    one is given, else the learned policy if one is given, else the scripted `opponent`."""
+    if mix:
+        return PilotMix([pilot_for(entry) for entry in mix])
+    return pilot_for(policy if policy is not None else opponent)

@@ -8,11 +8,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, replace
+from pathlib import Path
 
 import numpy as np
 
 from sims.aircombat.aircraft import InitialState
-from sims.aircombat.opponents import EVADER, PURSUER, REACTIVE, PilotConfig
+from sims.aircombat.opponents import EVADER, PILOTS, PURSUER, REACTIVE, PilotConfig
 from sims.aircombat.rewards import RewardConfig
 from sims.aircombat.weapons import WeaponsConfig
 
@@ -37,6 +38,7 @@ class Geometry:
     heading_offset_rad: Range = (-0.3, 0.3)
     opponent_speed_mps: Range = (220.0, 250.0)
     mirror: bool = False  # also flip the bearing and heading offsets' signs at random (symmetric starts)
+    swap_seats: bool = False  # the ownship starts in the opponent's place and vice versa (experiments.opponent)
 
     def sample(self, rng: np.random.Generator) -> tuple[InitialState, InitialState]:
         """Initial states of (ownship, opponent)."""
@@ -57,7 +59,7 @@ class Geometry:
             heading_rad=(heading + sign * draw(self.heading_offset_rad)) % (2 * math.pi),
             speed_mps=draw(self.opponent_speed_mps),
         )
-        return own, opponent
+        return (opponent, own) if self.swap_seats else (own, opponent)
 
 
 @dataclass(frozen=True)
@@ -78,6 +80,12 @@ class ScenarioConfig:
     overload_grace_s: float = 10.0
     collision_m: float = 30.0  # closer than this is a mid-air collision: both lost, counted as a crash
     trim: bool = False  # JSBSim's trim at reset (see Aircraft: off keeps seeded resets bitwise repeatable)
+    # a learned pilot's .npz (learned_pilot; relative paths from sims/aircombat/) flies the opponent instead of
+    # the scripted `opponent`
+    opponent_policy: str | None = None
+    # if given, every episode's opponent is drawn uniformly from these: scripted pilots' names (opponents.PILOTS)
+    # or learned pilots' .npz files (experiments.opponent's fictitious self-play); overrides the two above
+    opponent_mix: tuple[str, ...] = ()
 
     def __post_init__(self):
         if self.sim_hz <= 0 or self.agent_hz <= 0 or self.sim_hz % self.agent_hz:
@@ -89,10 +97,21 @@ class ScenarioConfig:
             raise ValueError(f"ScenarioConfig.floor_m ({self.floor_m}) must lie below the start altitudes")
         if not isinstance(self.opponent, PilotConfig):
             raise ValueError(f"ScenarioConfig.opponent must be a PilotConfig, got {self.opponent!r}")
+        for entry in (*self.opponent_mix, *([self.opponent_policy] if self.opponent_policy is not None else [])):
+            if entry not in PILOTS and not str(entry).endswith(".npz"):
+                raise ValueError(f"ScenarioConfig: unknown opponent {entry!r}; use one of {sorted(PILOTS)} or a "
+                                 "learned pilot's .npz file")  # fmt: skip
 
     @property
     def substeps(self) -> int:
         return self.sim_hz // self.agent_hz
+
+    @property
+    def opponent_name(self) -> str:
+        """Who flies the opponent: the mix's entries, the learned policy's file name, or the scripted pilot's."""
+        if self.opponent_mix:
+            return "mix of " + ", ".join(Path(entry).stem for entry in self.opponent_mix)
+        return Path(self.opponent_policy).stem if self.opponent_policy is not None else self.opponent.name
 
 
 NO_WEAPONS = WeaponsConfig(missiles_enabled=False, gun_enabled=False, countermeasures_enabled=False)
@@ -111,18 +130,24 @@ MEDIUM = ScenarioConfig(
              opponent_speed_mps=(230.0, 260.0), mirror=True),
     opponent=REACTIVE,
 )  # fmt: skip
-# Hard: neutral start with an immediate merge (head-on) against the armed pursuer.
+# Hard: neutral start with an immediate merge (head-on) against our learned pursuer (paper Sec. IV-B: a pursuer
+# "pre-trained and fixed"; ours is trained by experiments.opponent and shipped as LEARNED_PURSUER).
+LEARNED_PURSUER = "learned_pursuer.npz"
 HARD = ScenarioConfig(
     "hard",
     Geometry(range_m=(8000.0, 11000.0), bearing_rad=(-0.08, 0.08), heading_offset_rad=(math.pi - 0.1, math.pi + 0.1),
              opponent_speed_mps=(240.0, 270.0), mirror=True),
     opponent=PURSUER,
+    opponent_policy=LEARNED_PURSUER,
 )  # fmt: skip
-SCENARIOS = {s.name: s for s in (EASY, MEDIUM, HARD)}
+# Hard's geometry against the scripted armed pursuer (the Hard of the project before the learned one)
+HARD_SCRIPTED = replace(HARD, name="hard-scripted", opponent_policy=None)
+SCENARIOS = {s.name: s for s in (EASY, MEDIUM, HARD, HARD_SCRIPTED)}
 
 
 def get_scenario(scenario: str | ScenarioConfig) -> ScenarioConfig:
-    """A scenario by name ("easy", "medium", "hard") or a config passed through; anything else is an error."""
+    """A scenario by name ("easy", "medium", "hard", "hard-scripted") or a config passed through; anything else
+    is an error."""
     if isinstance(scenario, ScenarioConfig):
         return scenario
     if isinstance(scenario, str) and scenario.lower() in SCENARIOS:
