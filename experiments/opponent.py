@@ -230,6 +230,23 @@ def measure(config: OpponentConfig, generations: list[Path], max_steps: int) -> 
             "max_steps": max_steps, "table": table}  # fmt: skip
 
 
+def strength_table(strength: dict) -> str:
+    """The strength table as markdown: a row per opponent, a column per ownship, each cell the opponent's win rate
+    with its Wilson 95 % interval and the wins by kill / by the ownship's crash / losses / draws."""
+    table = strength["table"]
+    ownships = list(next(iter(table.values())))
+    lines = ["| opponent \\ ownship | " + " | ".join(ownships) + " |", "|---" * (len(ownships) + 1) + "|"]
+    for opponent_name, row in table.items():
+        cells = []
+        for ownship in ownships:
+            t = row[ownship]
+            low, high = t["win_rate_ci95"]
+            cells.append(f"{t['win_rate']:.2f} [{low:.2f}, {high:.2f}] ({t['wins_by_kill']}/{t['wins_by_crash']}/"
+                         f"{t['losses']}/{t['draws']})")  # fmt: skip
+        lines.append(f"| {opponent_name} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def write_replays(config: OpponentConfig, policy: Path, max_steps: int, directory: Path) -> list[dict]:
     """ACMI + PNG of the last generation's fights against the scripted pursuer's ownship: a win and a loss where
     both occur among the test seeds, else the first ones."""
@@ -278,6 +295,7 @@ def run(config: OpponentConfig, argv: list[str] | None = None) -> dict:
     print(f"strength over {config.test_episodes} test seeds per pairing")
     strength = measure(config, generations, max_steps)
     reporting.write_json(strength, root / "strength.json")
+    print(strength_table(strength))
     replays = write_replays(config, generations[-1], max_steps, root / "replays")
     command = "python -m experiments.opponent" + "".join(f" {arg}" for arg in (sys.argv[1:] if argv is None else argv))
     final = {

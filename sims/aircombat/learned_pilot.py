@@ -68,11 +68,23 @@ class NumpyPolicy:
             raise ValueError(f"a learned policy needs the arrays {missing}, which are not in the file")
         self.layers = {layer: (np.asarray(arrays[f"{layer}/kernel"], np.float32),
                                np.asarray(arrays[f"{layer}/bias"], np.float32)) for layer in LAYERS}  # fmt: skip
-        inputs = self.layers[PHI[0]][0].shape[0]
-        if inputs != obs_mod.OBS_DIM:
-            raise ValueError(f"the learned policy reads {inputs} features, the env observes {obs_mod.OBS_DIM}")
         low, high = (np.asarray(arrays[name], np.float32) for name in ("action_low", "action_high"))
         self.center, self.half_width = (low + high) / 2, (high - low) / 2
+        state_dim = self.layers[PHI[-1]][0].shape[1]
+        # each chain of layers must fit end to end: this also refuses a TART actor, whose pi_c reads more than z
+        for chain, inputs, outputs in ((PHI, obs_mod.OBS_DIM, state_dim), (DISCRETE_HEAD, state_dim, None),
+                                       (CONTINUOUS_HEAD, state_dim, 2 * low.size)):  # fmt: skip
+            width = inputs
+            for layer in chain:
+                kernel, bias = self.layers[layer]
+                if kernel.ndim != 2 or kernel.shape[0] != width or bias.shape != (kernel.shape[1],):
+                    raise ValueError(
+                        f"learned policy layer {layer}: kernel {kernel.shape} and bias {bias.shape} do "
+                        f"not take {width} inputs (an H-PPO actor with an MLP torso is needed)"
+                    )
+                width = kernel.shape[1]
+            if outputs is not None and width != outputs:
+                raise ValueError(f"learned policy layers {chain} give {width} outputs, {outputs} are needed")
 
     @property
     def num_parameters(self) -> int:
