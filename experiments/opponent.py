@@ -36,7 +36,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import shutil
 import subprocess
 import sys
 import time
@@ -269,11 +268,10 @@ def write_replays(config: OpponentConfig, policy: Path, max_steps: int, director
     return records
 
 
-def ship(policy: Path, manifest: dict, destination: Path = SHIPPED) -> Path:
-    """Copy `policy` to `destination` (.npz) with `manifest` (its sha256 checked against the copy)."""
-    shutil.copyfile(policy, destination.with_suffix(".npz.tmp"))
-    destination.with_suffix(".npz.tmp").replace(destination)
-    with np.load(destination) as data:
+def copy_policy(policy: Path, destination: Path, manifest: dict) -> Path:
+    """`policy`'s arrays written to `destination` (.npz) with `manifest` (write_policy adds the sha256 and the
+    catalogs), checked against each other (`--ship`: destination = sims/aircombat/learned_pursuer.npz)."""
+    with np.load(policy) as data:
         arrays = {name: data[name] for name in data.files}
     write_policy(destination, arrays, manifest)
     learned_pilot.check_agreement(destination)
@@ -309,10 +307,9 @@ def run(config: OpponentConfig, argv: list[str] | None = None) -> dict:
         "aircombat_config_last": manifests[-1]["aircombat_config"],
         "total_seconds": round(time.perf_counter() - began, 1),
     }  # fmt: skip
-    with np.load(generations[-1]) as data:
-        write_policy(root / "learned_pursuer.npz", {name: data[name] for name in data.files}, final)
+    copy_policy(generations[-1], root / "learned_pursuer.npz", final)
     if config.ship:
-        print(f"shipped: {ship(root / 'learned_pursuer.npz', final)}")
+        print(f"shipped: {copy_policy(generations[-1], SHIPPED, final)}")
     return final
 
 

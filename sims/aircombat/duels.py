@@ -43,7 +43,7 @@ def ownship_policy(env: AirCombatEnv, pilot: str, seed: int) -> Callable:
     flier.reset(np.random.default_rng(seed))
 
     def policy(obs, info):
-        option, controls = flier.act(env.pilot_view())
+        option, controls = flier.act(env.pilot_view(observe=flier.observes))
         return option, action_from_controls(controls)
 
     return policy

@@ -22,7 +22,7 @@ from sims.aircombat import observation as obs_mod
 from sims.aircombat import rewards, weapons
 from sims.aircombat.aircraft import Aircraft, AircraftState
 from sims.aircombat.autopilot import action_from_controls, controls_from_action  # noqa: F401 (the env's public API)
-from sims.aircombat.geometry import relative
+from sims.aircombat.geometry import Relative, relative
 from sims.aircombat.missile import DEFEATED, HIT, Missile
 from sims.aircombat.opponents import PilotView, make_pilot
 from sims.aircombat.scenarios import ScenarioConfig, get_scenario
@@ -249,20 +249,24 @@ class AirCombatEnv(gym.Env):
         self._opp_mask = weapons.action_mask(self._opp.arsenal, self._opp_rel, self._opp_threat, time_s) & alive
         self._own_mask[0] = self._opp_mask[0] = True
 
-    def pilot_view(self, side: str = OWNSHIP) -> PilotView:
-        """What a pilot flying `side` ("ownship" or "opponent") would see now, its observation included (see
-        `opponents.ScriptedPilot`, `learned_pilot.LearnedPilot`).
+    def pilot_view(self, side: str = OWNSHIP, observe: bool = True) -> PilotView:
+        """What a pilot flying `side` ("ownship" or "opponent") would see now, its observation included unless
+        `observe` is False (a scripted pilot never reads it; see `opponents.ScriptedPilot`, `learned_pilot`).
 
         With `opponents.ScriptedPilot(...).act(env.pilot_view())` and `action_from_controls`, the ownship can be
         flown by the same scripts as the opponents (tests and baselines do).
         """
         if side not in (OWNSHIP, OPPONENT):
             raise ValueError(f"pilot_view side must be {OWNSHIP!r} or {OPPONENT!r}, got {side!r}")
-        return self._view(side, observe=True)
+        return self._view(side, observe)
+
+    def _seat(self, side: str) -> tuple[_Side, _Side, Relative]:
+        """(that side, the other side, the geometry seen from that side)."""
+        return (self._own, self._opp, self._own_rel) if side == OWNSHIP else (self._opp, self._own, self._opp_rel)
 
     def _view(self, side: str, observe: bool) -> PilotView:
-        me, other = (self._own, self._opp) if side == OWNSHIP else (self._opp, self._own)
-        rel, mask = (self._own_rel, self._own_mask) if side == OWNSHIP else (self._opp_rel, self._opp_mask)
+        me, other, rel = self._seat(side)
+        mask = self._own_mask if side == OWNSHIP else self._opp_mask
         return PilotView(me.state, other.state, rel, mask.copy(), self._incoming(side), self._steps * self._agent_dt,
                          self.scenario.floor_m, self._observe(side) if observe else None)  # fmt: skip
 
@@ -272,8 +276,7 @@ class AirCombatEnv(gym.Env):
 
     def _observe(self, side: str = OWNSHIP) -> np.ndarray:
         """The observation from `side`'s seat (the opponent's: the same catalog with the aircraft swapped)."""
-        me, other = (self._own, self._opp) if side == OWNSHIP else (self._opp, self._own)
-        rel = self._own_rel if side == OWNSHIP else self._opp_rel
+        me, other, rel = self._seat(side)
         in_flight = sum(m.active and m.launcher == side for m in self._missiles)
         return obs_mod.observe(me.state, other.state, rel, me.arsenal, other.arsenal, self._incoming(side),
                                in_flight, self._steps / self.scenario.max_steps)  # fmt: skip

@@ -155,15 +155,18 @@ class PilotMix:
         return self.current.act(view)
 
 
+def known_opponent(entry: str) -> bool:
+    """Whether `entry` names an opponent `pilot_for` can build: a scripted pilot's name or a learned pilot's .npz."""
+    return entry in PILOTS or str(entry).endswith(".npz")
+
+
 def pilot_for(entry: str | PilotConfig):
     """The pilot of one entry: a `PilotConfig` or a scripted pilot's name (`PILOTS`), or a learned pilot's .npz."""
     if isinstance(entry, PilotConfig):
         return ScriptedPilot(entry)
-    if entry in PILOTS:
-        return ScriptedPilot(PILOTS[entry])
-    if str(entry).endswith(".npz"):
-        return LearnedPilot(entry)
-    raise ValueError(f"unknown opponent {entry!r}: use one of {sorted(PILOTS)} or a learned pilot's .npz file")
+    if not known_opponent(entry):
+        raise ValueError(f"unknown opponent {entry!r}: use one of {sorted(PILOTS)} or a learned pilot's .npz file")
+    return ScriptedPilot(PILOTS[entry]) if entry in PILOTS else LearnedPilot(entry)
 
 
 def make_pilot(opponent: PilotConfig, policy: str | None = None, mix: tuple[str, ...] = ()):

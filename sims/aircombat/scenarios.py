@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from sims.aircombat.aircraft import InitialState
-from sims.aircombat.opponents import EVADER, PILOTS, PURSUER, REACTIVE, PilotConfig
+from sims.aircombat.opponents import EVADER, PILOTS, PURSUER, REACTIVE, PilotConfig, known_opponent
 from sims.aircombat.rewards import RewardConfig
 from sims.aircombat.weapons import WeaponsConfig
 
@@ -98,7 +98,7 @@ class ScenarioConfig:
         if not isinstance(self.opponent, PilotConfig):
             raise ValueError(f"ScenarioConfig.opponent must be a PilotConfig, got {self.opponent!r}")
         for entry in (*self.opponent_mix, *([self.opponent_policy] if self.opponent_policy is not None else [])):
-            if entry not in PILOTS and not str(entry).endswith(".npz"):
+            if not known_opponent(entry):
                 raise ValueError(f"ScenarioConfig: unknown opponent {entry!r}; use one of {sorted(PILOTS)} or a "
                                  "learned pilot's .npz file")  # fmt: skip
 
