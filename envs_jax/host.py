@@ -4,7 +4,7 @@ the one the JSBSim pool keeps).
 `JaxEnvOnHost(env, params, num_envs)` steps `num_envs` copies of `env` with one jitted vmapped call per step and
 hands every array back as numpy, with the same auto-reset and info["final_obs"] contract as `envs_jax.core`. The
 keys it gets, one per env, are the ones the on-device driver would give each env at the same step, so a learner
-driven through it sees the same episodes as one that scans the env on device (tests/test_host_driver.py).
+driven through it sees the same episodes as one that scans the env on device (tests/tart/test_host_driver.py).
 """
 
 from __future__ import annotations

@@ -5,7 +5,7 @@
 of `rollout_steps` steps: the jitted `decide` (tart.act on the whole batch), the host env's step on numpy
 actions, the jitted `record` (the Transition and the context update), and then the same jitted `learn` as
 driver 1 (ppo.make_parts: GAE per head, the fused Eq. (10) epochs, the carry update). Both drivers call the same
-three functions, so on the same env and seed they compute the same update (tests/test_host_driver.py).
+three functions, so on the same env and seed they compute the same update (tests/tart/test_host_driver.py).
 
 Seeds: with `num_seeds=S` the host env holds S * B envs (B = config.num_envs), seed s owning envs s*B .. s*B +
 B - 1; every array's batch axis is reshaped to (S, B) for the learner, which is vmapped over seeds, and `init`

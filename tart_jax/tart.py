@@ -362,7 +362,7 @@ def grouped_info_nce(
     def block(h, p, valid, episode_id, hard, hard_valid, key):
         # the temporal shuffle: one permutation of the block's segments, with the positive mask built from the
         # permuted ids (equal to permuting the mask's rows and columns, segments.shuffle_negatives, minus an
-        # (N, N) gather); the full-block InfoNCE below is invariant to it (tests/test_segments.py)
+        # (N, N) gather); the full-block InfoNCE below is invariant to it (tests/tart/test_segments.py)
         order = jax.random.permutation(key, num_steps * group)
         flat = segments.flatten_time_env
         valid, episode_id = jnp.ravel(valid)[order], jnp.ravel(episode_id)[order]

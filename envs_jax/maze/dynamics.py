@@ -51,7 +51,7 @@ def inside_map(pos: jax.Array, height: int, width: int) -> jax.Array:
 def resolve_soft(pos: jax.Array, target: jax.Array, passable: jax.Array) -> tuple[jax.Array, jax.Array]:
     """Simultaneous moves of A agents under POGEMA 1.4.0's `soft` collision system.
 
-    The closed form of POGEMA's rule (checked against its traces in tests/test_pogema_parity.py):
+    The closed form of POGEMA's rule (checked against its traces in tests/envs/maze/test_pogema_parity.py):
       1. a move into an impassable cell stays;
       2. two agents swapping cells both stay;
       3. among movers with the same target, the lowest index gets it, the others stay;

@@ -8,7 +8,7 @@ free cell when it expires inside one. Background agents are ignored, so on Hard 
 what any policy can reach (agents can only block), and on Easy / Medium it is exact.
 
 The move rules are written here again in numpy, vectorized over every state at once, because the search needs
-each state's successors without JAX; `tests/test_maze_oracle.py` checks them against `MazeEnv.transition` on
+each state's successors without JAX; `tests/envs/maze/test_maze_oracle.py` checks them against `MazeEnv.transition` on
 random states and the whole oracle against an exhaustive search over the env's own steps on hand maps.
 
 The search is goal-free: a transition "hits" a cell when its first sub-move or its final cell is that cell

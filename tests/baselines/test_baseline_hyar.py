@@ -1,0 +1,357 @@
+"""HyAR (tart_jax/baselines/hyar.py, hyar_vae.py): the cVAE's networks, ELBO terms and dynamics target, the latent
+space constraint, masked nearest-embedding decoding, TD3's target and twin loss, and the relabelling rule, each
+against numpy on hand or tiny inputs; then one jitted scenario of the real learner (warm-up, schedule, gradient
+routing, masks, determinism) and the learning probe."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from offpolicy_helpers import TINY_OFFPOLICY, TINY_TRAIN, train_and_evaluate_seeds
+from train_helpers import LEARNING_SEEDS, passing
+
+from envs_jax import probes
+from tart_jax.baselines import hyar, offpolicy_config_for, replay
+from tart_jax.baselines import hyar_vae as rep
+from tart_jax.config import config_for
+
+pytestmark = pytest.mark.timeout(120)
+
+TOLERANCE = {"rtol": 1e-5, "atol": 1e-6}
+
+
+def test_gaussian_kl_on_hand_numbers():
+    mean = jnp.array([[0.0, 1.0], [0.5, -1.0]])
+    log_std = jnp.log(jnp.array([[1.0, 2.0], [0.5, 1.0]]))
+    # per element -1/2 (1 + log s^2 - m^2 - s^2): 0, 2 - ln 2, ln 2 - 1/4, 1/2; their mean is 2.25 / 4
+    assert float(rep.gaussian_kl(mean, log_std)) == pytest.approx(0.5625, rel=1e-6)
+
+
+def test_elbo_terms_and_weighted_sum_match_numpy():
+    rng = np.random.default_rng(0)
+    reconstruction, continuous = rng.uniform(-1, 1, (2, 5, 2))
+    predicted, delta = rng.uniform(-1, 1, (2, 5, 7))
+    mean, log_std = rng.normal(size=(2, 5, 3))
+    weights = (1.0, 2.0, 0.5)
+    total, terms = rep.vae_loss_terms(*map(jnp.asarray, (reconstruction, predicted, mean, log_std, continuous, delta)),
+                                      weights)  # fmt: skip
+    kl = np.mean(-0.5 * (1 + 2 * log_std - mean**2 - np.exp(2 * log_std)))
+    dynamics, parameter = np.mean((predicted - delta) ** 2), np.mean((reconstruction - continuous) ** 2)
+    np.testing.assert_allclose(float(terms["loss_dynamics"]), dynamics, **TOLERANCE)
+    np.testing.assert_allclose(float(terms["loss_parameter"]), parameter, **TOLERANCE)
+    np.testing.assert_allclose(float(terms["loss_kl"]), kl, **TOLERANCE)
+    np.testing.assert_allclose(float(total), dynamics + 2 * parameter + 0.5 * kl, **TOLERANCE)
+
+
+def test_dynamics_target_halves_the_change_of_the_vector_features():
+    vector = jnp.array([[1.0, -1.0, 0.25], [0.0, 0.0, 0.0]])
+    next_vector = jnp.array([[-1.0, 1.0, 0.25], [0.5, -0.5, 1.0]])
+    np.testing.assert_allclose(
+        np.asarray(rep.dynamics_target(vector, next_vector)), [[-1.0, 1.0, 0.0], [0.25, -0.25, 0.5]]
+    )  # features in [-1, 1] -> the change in [-1, 1], the tanh head's range
+
+
+def numpy_vae(params):
+    """The reference architecture in numpy from the module's parameters (features stand in for s)."""
+    p = jax.tree.map(np.asarray, params["params"])
+    dense = lambda name, x, sub=None: x @ (p[name][sub] if sub else p[name])["kernel"] + (  # noqa: E731
+        p[name][sub] if sub else p[name])["bias"]  # fmt: skip
+    relu = lambda x: np.maximum(x, 0.0)  # noqa: E731
+
+    def body(name, x):
+        return relu(dense(name, relu(dense(name, x, "Dense_0")), "Dense_1"))
+
+    def encode(features, embedding, continuous):
+        fused = relu(dense("encoder_state", np.concatenate([features, embedding], -1)))
+        fused = fused * relu(dense("encoder_action", continuous))
+        mean, log_std = np.split(dense("encoder_head", body("encoder_body", fused)), 2, axis=-1)
+        return mean, np.clip(log_std, -4.0, 15.0)
+
+    def decode(features, embedding, latent):
+        fused = relu(dense("decoder_state", np.concatenate([features, embedding], -1)))
+        v = body("decoder_body", fused * relu(dense("decoder_latent", latent)))
+        delta = dense("dynamics_head", relu(dense("dynamics_head", v, "Dense_0")), "Dense_1")
+        return np.tanh(dense("parameter_head", v)), np.tanh(delta)
+
+    return encode, decode
+
+
+def test_lsc_box_is_the_reference_percentile_border_and_maps_both_ways():
+    latents = np.random.default_rng(2).normal(size=(250, 3)).astype(np.float32)
+    low, high = rep.lsc_box(jnp.asarray(latents), 2.0)
+    ordered = np.sort(latents, axis=0)
+    border = int(2.0 * 250 / 100)  # 5: the reference's int(range_rate * N / 100)
+    np.testing.assert_array_equal(np.asarray(low), ordered[border])
+    np.testing.assert_array_equal(np.asarray(high), ordered[250 - border - 1])
+    np.testing.assert_allclose(np.asarray(low), np.percentile(latents, 2, axis=0), atol=0.05)
+    low, high = jnp.array([-2.0, 0.0, 1.0]), jnp.array([2.0, 4.0, 3.0])
+    np.testing.assert_allclose(np.asarray(rep.to_latent(jnp.array([-1.0, 0.0, 1.0]), low, high)), [-2.0, 2.0, 3.0])
+    np.testing.assert_allclose(np.asarray(rep.to_latent(jnp.array([0.5, -0.5, 0.0]), low, high)), [1.0, 1.0, 2.0])
+    policy = rep.to_policy(jnp.array([1.0, 5.0, 0.0]), low, high)  # out of the box: clipped to [-1, 1]
+    np.testing.assert_allclose(np.asarray(policy), [0.5, 1.0, -1.0])
+
+
+def test_nearest_embedding_decoding_respects_the_mask():
+    table = jnp.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0]])
+    embedding = jnp.array([[0.9, 0.1], [-0.8, 0.3], [-0.8, 0.3], [0.1, -0.9]])
+    mask = jnp.array([[True, True, True], [True, True, True], [True, True, False], [False, False, True]])
+    distance = ((np.asarray(embedding)[:, None] - np.asarray(table)[None]) ** 2).sum(-1)
+    expected = np.argmin(np.where(np.asarray(mask), distance, np.inf), axis=1)
+    np.testing.assert_array_equal(np.asarray(rep.nearest_option(embedding, table, mask)), expected)
+    np.testing.assert_array_equal(expected, [0, 2, 1, 2])  # row 2: option 2 is nearest but masked
+
+
+def test_td3_target_takes_the_min_of_twin_targets_at_the_smoothed_action():
+    key = jax.random.PRNGKey(3)
+    next_action = jnp.array([[0.95, -0.2, 0.0], [-0.99, 0.5, 0.3], [0.1, 0.1, -1.0]])
+    w1, w2 = np.array([1.0, -2.0, 0.5]), np.array([-1.0, 0.5, 2.0])
+    reward, terminated = jnp.array([1.0, -0.5, 0.2]), jnp.array([0.0, 1.0, 0.0])
+    target = hyar.td3_target(key, next_action, lambda a: (a @ w1, a @ w2), reward, terminated, gamma=0.9,
+                             policy_noise=0.3, noise_clip=0.2)  # fmt: skip
+    noise = np.clip(0.3 * np.asarray(jax.random.normal(key, next_action.shape)), -0.2, 0.2)
+    smoothed = np.clip(np.asarray(next_action) + noise, -1.0, 1.0)
+    expected = np.asarray(reward) + 0.9 * (1 - np.asarray(terminated)) * np.minimum(smoothed @ w1, smoothed @ w2)
+    np.testing.assert_allclose(np.asarray(target), expected, **TOLERANCE)
+
+
+class LinearTwin:
+    """Stand-in critic: Q1 = a @ w1, Q2 = a @ w2."""
+
+    def apply(self, params, obs, action):
+        return action @ params["w1"], action @ params["w2"]
+
+
+def test_twin_critic_loss_sums_both_mse():
+    rng = np.random.default_rng(4)
+    params = {"w1": jnp.asarray(rng.normal(size=3)), "w2": jnp.asarray(rng.normal(size=3))}
+    action, target = rng.uniform(-1, 1, (6, 3)), rng.normal(size=6)
+    loss, q1 = hyar.twin_critic_loss(params, LinearTwin(), None, jnp.asarray(action), jnp.asarray(target))
+    w1, w2 = np.asarray(params["w1"]), np.asarray(params["w2"])
+    expected = np.mean((action @ w1 - target) ** 2) + np.mean((action @ w2 - target) ** 2)
+    np.testing.assert_allclose(float(loss), expected, rtol=1e-5)
+    np.testing.assert_allclose(np.asarray(q1), action @ w1, rtol=1e-5)
+
+
+def test_relabelling_rule_on_hand_cases():
+    table = jnp.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0]])
+    embedding = np.array([[0.9, 0.1], [0.9, 0.1], [-0.9, 0.0], [0.2, 0.9]])
+    latent = np.array([[0.1], [0.2], [0.3], [0.4]])
+    option = np.array([0, 1, 1, 1])
+    mask = np.array([[True] * 3, [True] * 3, [True, True, False], [True] * 3])
+    error = np.array([0.1, 0.5, 0.6, 0.49])  # against 5 x 0.1: kept, >= (relabelled), relabelled, kept
+    reencoded = np.array([[-0.5], [0.7], [1.5], [0.0]])
+    noise = np.full((4, 2), 0.3)
+    record, stale_embedding, stale_latent = hyar.relabel_records(
+        jnp.asarray(np.concatenate([embedding, latent], -1)), jnp.asarray(option), jnp.asarray(mask), table,
+        jnp.asarray(error), jnp.float32(0.1), jnp.asarray(reencoded), jnp.asarray(noise),
+    )  # fmt: skip
+    # row 0 decodes to 0 (kept); row 1 to 0, not 1 (relabelled to e_1 + noise, clipped); row 2 decodes to 2 without
+    # the mask but to 1 with it (kept); row 3 to 1 (kept)
+    np.testing.assert_array_equal(np.asarray(stale_embedding), [False, True, False, False])
+    np.testing.assert_array_equal(np.asarray(stale_latent), [False, True, True, False])
+    expected = np.array([[0.9, 0.1, 0.1], [0.3, 1.0, 0.7], [-0.9, 0.0, 1.0], [0.2, 0.9, 0.4]])
+    np.testing.assert_allclose(np.asarray(record), expected, **TOLERANCE)
+
+
+# --- the real learner: the learning probe, then one jitted scenario that starts from the trained state ---------
+
+# our choices for a CI budget (the reference's VAE lr 1e-4 over 5000 pre-training steps and TD3 lr 3e-4 need
+# many times the env steps): a faster VAE, more learning steps per env step, and exploration annealed over most
+# of the run like the reference's sigma 1 -> 0.1 over its first 1000 episodes of TD3 (seeds 0-9 at this budget:
+# 8 of 10 reach >= 0.89; seeds 4 and 6 stop at ~0.6, the actor stuck on a wrong option in one context)
+BANDIT_OVERRIDES = {"vae_pretrain_steps": 500, "vae_lr": 1e-3, "lsc_samples": 1024, "gradient_steps": 16,
+                    "actor_lr": 1e-3, "critic_lr": 1e-3, "exploration_fraction": 0.8}  # fmt: skip
+# the scenario's schedule: a 2-step warm-up, a VAE step every 3rd learning step, the actor every 2nd
+PRETRAIN, VAE_EVERY, DELAY, UPDATES, ROWS = 2, 3, 2, 6, 256
+# HyAR's probe results spread most (a seed can leave the actor on a wrong option in one context): 4 of the 6
+HYAR_PASSES = 4
+MASKS = np.array([[True, True, True], [True, True, False], [False, True, False], [True, False, True]])
+
+
+@pytest.fixture(scope="module")
+def learned_seeds():
+    """The tied bandit of the TART tests (an a_c ignoring a_d would be capped at 1/3), trained on every learning
+    seed; the scenario below starts from seed 0's state."""
+    env, params = probes.make_hybrid_bandit(decoy_value=1.0)
+    return train_and_evaluate_seeds("hyar", env, params, 8000, LEARNING_SEEDS, offpolicy_overrides=BANDIT_OVERRIDES)
+
+
+@pytest.fixture(scope="module")
+def learned(learned_seeds):
+    return {"state": jax.tree.map(lambda x: x[0], learned_seeds["state"])}
+
+
+@pytest.mark.learning
+@pytest.mark.timeout(600)
+def test_hyar_solves_the_hybrid_bandit(learned_seeds):
+    """Optimum 1.0, uniform random 0.043. Greedy return after 8000 env steps on a 2-core AMD EPYC: seeds 0-7
+    vmapped 0.927 0.920 0.919 0.950 0.985 0.819 0.911 0.885; seeds 0-5, one per host device, 0.943 0.922 0.935
+    0.885 0.986 0.809. (On the Intel Xeon of an earlier session seeds 4 and 6 of 0-9 stopped at ~0.6: hence k of n.)"""
+    count, message = passing(learned_seeds["mean_return"], 0.8)
+    assert count >= HYAR_PASSES, message
+
+
+def scheduled_algorithm():
+    """HyAR with the learning test's networks (so its trained state fits) and the scenario's schedule."""
+    train = config_for("hppo", **TINY_TRAIN)
+    schedule = {"vae_pretrain_steps": PRETRAIN, "vae_every": VAE_EVERY, "policy_delay": DELAY}
+    config = offpolicy_config_for("hyar", **{**TINY_OFFPOLICY, **BANDIT_OVERRIDES, **schedule})
+    return hyar.make(train, config, probes.HybridBandit.spec), config
+
+
+def scenario(trained, buffer, key):
+    """From the trained state with its update counter reset to 0 (so the warm-up runs again): act on ROWS replay
+    observations under the masks MASKS, run UPDATES updates on the trained replay, then act and greedy again."""
+    algorithm, _ = scheduled_algorithm()
+    state = trained._replace(steps=jnp.int32(0))
+    rows_key, warm_key, update_key, late_key = jax.random.split(key, 4)
+    obs = replay.sample(buffer, rows_key, ROWS).obs
+    obs = {**obs, "action_mask": jnp.asarray(np.resize(MASKS, (ROWS, 3)))}
+
+    def learn(state, key):
+        state, metrics = algorithm.update(state, buffer, key)
+        return state, (state, metrics)
+
+    last, (states, metrics) = jax.lax.scan(learn, state, jax.random.split(update_key, UPDATES))
+    warm = algorithm.act(state, obs, warm_key, jnp.float32(0.0))
+    late = algorithm.act(last, obs, late_key, jnp.float32(1.0))
+    return {"first": state, "states": states, "metrics": metrics, "obs": obs, "last": last, "warm": warm,
+            "late": late, "greedy": algorithm.greedy(last, obs)}  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def run(learned):
+    compiled = jax.jit(scenario)
+    trained, buffer = learned["state"].params, learned["state"].buffer
+    return compiled, jax.device_get(compiled(trained, buffer, jax.random.PRNGKey(0))), (trained, buffer)
+
+
+def test_vae_networks_match_a_numpy_forward_with_product_fusion_and_clamps(run):
+    _, config = scheduled_algorithm()  # the learner's (trained) VAE: its parameters come with the scenario
+    torso = {"spec": probes.HybridBandit.spec, "channels": TINY_TRAIN["channels"], "num_blocks": 0,
+             "state_dim": TINY_TRAIN["state_dim"]}  # fmt: skip
+    vae = rep.ConditionalVAE(num_options=3, embed_dim=config.embed_dim, latent_dim=config.latent_dim,
+                             continuous_dim=2, vector_dim=len(probes.VECTOR_FEATURES), hidden=config.hidden,
+                             **torso)  # fmt: skip
+    params = run[1]["first"].vae
+    embeddings = np.asarray(params["params"]["embeddings"])
+    assert embeddings.shape == (3, config.embed_dim)
+    np.testing.assert_allclose(np.asarray(vae.apply(params, method=vae.table)), np.tanh(embeddings), **TOLERANCE)
+    rng = np.random.default_rng(1)
+    sizes = (TINY_TRAIN["state_dim"], config.embed_dim, 2, config.latent_dim)
+    features, embedding, continuous, latent = (rng.normal(size=(4, d)).astype(np.float32) for d in sizes)
+    encode, decode = numpy_vae(params)
+    for got, want in zip(vae.apply(params, features, embedding, continuous, method=vae.encode),
+                         encode(features, embedding, continuous), strict=True):  # fmt: skip
+        np.testing.assert_allclose(np.asarray(got), want, rtol=1e-4, atol=1e-5)
+    for got, want in zip(vae.apply(params, features, embedding, latent, method=vae.decode),
+                         decode(features, embedding, latent), strict=True):  # fmt: skip
+        np.testing.assert_allclose(np.asarray(got), want, rtol=1e-4, atol=1e-5)
+
+    def with_bias(name, bias):
+        layer = params["params"][name]
+        return {"params": {**params["params"], name: {**layer, "bias": jnp.asarray(bias, jnp.float32)}}}
+
+    # the fusion is a product: with the x branch silent (x = 0, its bias 0) q ignores s and e entirely
+    silent = with_bias("encoder_action", np.zeros(config.hidden))
+    zero = np.zeros((4, 2), np.float32)
+    first = vae.apply(silent, features, embedding, zero, method=vae.encode)
+    second = vae.apply(silent, rng.normal(size=features.shape).astype(np.float32), -embedding, zero, method=vae.encode)
+    np.testing.assert_allclose(np.asarray(first[0]), np.asarray(second[0]), atol=1e-6)
+    # log sigma is clamped to [-4, 15]
+    for value, bound in ((100.0, 15.0), (-100.0, -4.0)):
+        bias = np.asarray(params["params"]["encoder_head"]["bias"]).copy()
+        bias[config.latent_dim :] = value
+        _, log_std = vae.apply(with_bias("encoder_head", bias), features, embedding, continuous, method=vae.encode)
+        np.testing.assert_allclose(np.asarray(log_std), bound)
+
+
+def changed(before, after):
+    return any(not np.array_equal(a, b) for a, b in zip(jax.tree.leaves(before), jax.tree.leaves(after), strict=True))
+
+
+def test_warm_up_acts_like_the_random_collector(run):
+    out = run[1]
+    warm, mask = out["warm"], np.asarray(out["obs"]["action_mask"])
+    assert np.all(mask[np.arange(ROWS), warm.option])
+    counts = np.bincount(warm.option[mask.all(-1)], minlength=3)  # uniform where all three are allowed
+    assert counts.min() > 0.2 * counts.sum(), counts
+    np.testing.assert_array_equal(warm.option[(mask == MASKS[2]).all(-1)], 1)  # the one-option rows
+    assert np.all(np.abs(warm.continuous) <= 1.0) and warm.continuous.min() < -0.9 < 0.9 < warm.continuous.max()
+    table = np.tanh(out["first"].vae["params"]["embeddings"])
+    embed_dim = table.shape[-1]
+    np.testing.assert_allclose(warm.record[:, :embed_dim], table[warm.option], **TOLERANCE)  # its representation
+
+
+def test_update_schedule_and_gradient_routing(run):
+    out = run[1]
+    states = [out["first"]] + [jax.tree.map(lambda x, i=i: x[i], out["states"]) for i in range(UPDATES)]
+    metrics = out["metrics"]
+    vae_steps = [1.0, 1.0, 1.0, 0.0, 0.0, 1.0]  # warm-up, then every VAE_EVERY-th learning step from the first
+    np.testing.assert_array_equal(metrics["vae_trained"], vae_steps)
+    np.testing.assert_array_equal(metrics["td3_trained"], [0.0, 0.0, 1.0, 1.0, 1.0, 1.0])
+    for step in range(UPDATES):
+        before, after = states[step], states[step + 1]
+        td3, actor_step = step >= PRETRAIN, step >= PRETRAIN and (step - PRETRAIN + 1) % DELAY == 0
+        assert changed(before.vae, after.vae) == bool(vae_steps[step]), step  # only the VAE loss moves the VAE
+        embeddings = (before.vae["params"]["embeddings"], after.vae["params"]["embeddings"])
+        assert changed(*embeddings) == bool(vae_steps[step]), step  # ... and it trains the table E
+        assert changed(before.critic, after.critic) == td3, step
+        assert changed(before.actor, after.actor) == actor_step, step  # the delayed actor step
+        assert changed(before.target_actor, after.target_actor) == actor_step, step
+        assert changed(before.target_critic, after.target_critic) == actor_step, step
+        box_refreshed = step == PRETRAIN - 1 or (td3 and vae_steps[step])
+        assert changed((before.lsc_low, before.dynamics_loss), (after.lsc_low, after.dynamics_loss)) == box_refreshed
+    last = out["last"]
+    assert np.all(last.lsc_low < last.lsc_high) and last.dynamics_loss > 0
+    for name in ("relabel_discrete", "relabel_continuous"):
+        assert np.all((metrics[name] >= 0) & (metrics[name] <= 1))
+    assert np.all(np.isfinite(metrics["loss_total"]))
+
+
+def test_acting_decodes_the_nearest_allowed_embedding(run):
+    out = run[1]
+    last, late = out["last"], out["late"]
+    mask = np.asarray(out["obs"]["action_mask"])
+    table = np.tanh(last.vae["params"]["embeddings"])
+    distance = ((late.record[:, None, : table.shape[-1]] - table[None]) ** 2).sum(-1)
+    np.testing.assert_array_equal(late.option, np.argmin(np.where(mask, distance, np.inf), axis=1))
+    assert np.all(np.abs(late.record) <= 1.0) and np.all(np.abs(late.continuous) <= 1.0)
+    greedy_option, greedy_continuous = out["greedy"]
+    assert np.all(mask[np.arange(ROWS), greedy_option]) and greedy_continuous.shape == (ROWS, 2)
+    one_option = (mask == MASKS[2]).all(-1)
+    np.testing.assert_array_equal(late.option[one_option], 1)
+    np.testing.assert_array_equal(greedy_option[one_option], 1)
+
+
+def test_same_seed_same_run_and_another_seed_differs(run):
+    compiled, out, inputs = run
+    again = jax.device_get(compiled(*inputs, jax.random.PRNGKey(0)))
+    for a, b in zip(jax.tree.leaves(out), jax.tree.leaves(again), strict=True):
+        np.testing.assert_array_equal(a, b)
+    other = jax.device_get(compiled(*inputs, jax.random.PRNGKey(1)))
+    assert changed(out["last"].actor, other["last"].actor)
+
+
+def test_update_vmaps_over_seeds(learned):
+    algorithm, _ = scheduled_algorithm()
+    state, buffer = learned["state"].params, learned["state"].buffer
+    seeds = jax.tree.map(lambda x: jnp.stack([x, x]), (state, buffer))  # traced only: no second compile
+    keys = jax.random.split(jax.random.PRNGKey(0), 2)
+    new_state, metrics = jax.eval_shape(jax.vmap(algorithm.update), *seeds, keys)
+    assert new_state.steps.shape == (2,) and metrics["loss_total"].shape == (2,)
+
+
+@pytest.mark.learning
+@pytest.mark.slow  # the bandit test checks learning in CI; this one adds the two-step credit (-m slow)
+@pytest.mark.timeout(900)
+def test_solves_the_markov_two_step_probe():
+    """show_context=True: with c hidden at step 2 the one-step TD target averages over contexts (0.23-0.36
+    reached); a_c ignoring d1: <= 1/3. Greedy return after 16,000 env steps, seeds 0-5, one per host device,
+    2-core AMD EPYC: 0.970 0.988 0.980 0.952 0.988 0.988."""
+    env, params = probes.make_two_step_probe(show_context=True)
+    result = train_and_evaluate_seeds("hyar", env, params, 16_000, LEARNING_SEEDS, offpolicy_overrides=BANDIT_OVERRIDES)
+    count, message = passing(result["mean_return"], 0.8)
+    assert count >= HYAR_PASSES, message

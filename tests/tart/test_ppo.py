@@ -1,0 +1,90 @@
+"""The shared trainer as H-PPO (and its config checks): learning thresholds at fixed seeds, determinism, vmap."""
+
+from __future__ import annotations
+
+import chex
+import jax
+import numpy as np
+import pytest
+from train_helpers import LEARNING_PASSES, LEARNING_SEEDS, passing, train, train_seeds
+
+import envs_jax.maze as maze
+from envs_jax import probes
+from tart_jax import ppo
+from tart_jax.config import TrainConfig, config_for
+
+pytestmark = pytest.mark.timeout(300)
+
+
+@pytest.mark.parametrize(
+    "field, value, message",
+    [
+        ("num_minibatches", 3, "num_envs = 8 is not divisible by num_minibatches = 3"),
+        ("num_envs", 0, "num_envs must be >= 1"),
+        ("learning_rate", -1e-3, "learning_rate must be > 0"),
+        ("gamma", 1.5, "0 < gamma <= 1"),
+    ],
+)
+def test_bad_config_fails_before_compiling_naming_the_field(field, value, message):
+    env, params = probes.make_hybrid_bandit()
+    config = TrainConfig(**{"num_envs": 8, "rollout_steps": 4, field: value})
+    with pytest.raises(ValueError, match=message):
+        ppo.make_train(config, env, params)
+
+
+def test_unknown_algo_and_field_are_named():
+    with pytest.raises(ValueError, match="unknown algo 'ppo2'"):
+        config_for("ppo2")
+    with pytest.raises(ValueError, match="num_env"):
+        config_for("tart", num_env=3)
+    with pytest.raises(ValueError, match="use_nce and use_vq need use_representation"):
+        TrainConfig(use_representation=False).validate()
+
+
+@pytest.mark.learning
+def test_hppo_solves_the_hybrid_bandit():
+    """Random play returns 0.043 (probes.py); the optimum is 1.0. At learning_rate 1e-3 every seed reached ~0.99
+    by update 14, and then some collapsed (seeds 0 and 1: 0.65 and 0.35 by update 30; not investigated here, a
+    candidate is the advantage normalization of near-constant returns), so the test runs the trainer's default
+    3e-4 for 20 updates (20,480 env steps): mean return of the last 5 updates, seeds 0-5, one per host device,
+    2-core AMD EPYC: 0.989 0.993 0.993 0.996 0.992 0.989 (threshold 0.8; at 30 updates, the earlier budget, 0.948
+    0.984 0.991 0.994 0.997 0.991)."""
+    env, params = probes.make_hybrid_bandit()
+    config = config_for("hppo", num_envs=64, rollout_steps=16, updates_per_chunk=10)
+    _, metrics = train_seeds(env, params, config, LEARNING_SEEDS, chunks=2)
+    count, message = passing(metrics["episode_return"][:, -5:].mean(1), 0.8)
+    assert count >= LEARNING_PASSES, message
+
+
+@pytest.mark.learning
+def test_hppo_learns_the_easy_maze():
+    """A uniformly random hybrid policy succeeds in about 20 % of Easy episodes (experiments.maze_demo); a
+    shortest-path follower returns about 0.9, random play about -1.5. Training success / return of the last 5 of 30
+    updates (61,440 env steps), seeds 0-5, one per host device, 2-core AMD EPYC: success 1.0 1.0 0.999 1.0 1.0 1.0,
+    return 0.865 0.875 0.775 0.839 0.831 0.870 (thresholds 0.9 and 0.6; at 25 updates seed 2's return was 0.538,
+    so the budget stays)."""
+    env, params = maze.make("easy")
+    config = config_for("hppo", num_envs=64, rollout_steps=32, updates_per_chunk=10)
+    _, metrics = train_seeds(env, params, config, LEARNING_SEEDS, chunks=3)
+    count, message = passing(metrics["success_rate"][:, -5:].mean(1), 0.9)
+    assert count >= LEARNING_PASSES, message
+    count, message = passing(metrics["episode_return"][:, -5:].mean(1), 0.6)
+    assert count >= LEARNING_PASSES, message
+
+
+def test_same_seed_same_metrics_and_seeds_vmap():
+    # the settings of test_tart.py's SMALL: the ablation test's H-PPO programs, served by the compilation cache
+    env, params = maze.make("easy")
+    config = config_for("hppo", num_envs=16, rollout_steps=8, updates_per_chunk=2, num_epochs=1, num_minibatches=2,
+                        warmup_updates=1)  # fmt: skip
+    state_a, metrics_a = train(env, params, config, seed=3)
+    state_b, metrics_b = train(env, params, config, seed=3)
+    chex.assert_trees_all_equal(metrics_a, metrics_b)
+    chex.assert_trees_all_equal(state_a.params, state_b.params)
+    init, update_chunk = ppo.make_train(config, env, params)
+    states = jax.jit(jax.vmap(init))(jax.random.split(jax.random.PRNGKey(3), 2))
+    states, metrics = jax.jit(jax.vmap(update_chunk))(states)
+    assert metrics["loss_value"].shape == (2, 2)
+    assert np.isfinite(np.asarray(metrics["loss_value"])).all()
+    leaves = jax.tree.leaves(states.params)
+    assert any(not np.array_equal(np.asarray(leaf[0]), np.asarray(leaf[1])) for leaf in leaves)
