@@ -3,8 +3,9 @@
 A `BranchPoint` is everything a rollout continues from: the env state (copied, since the functional env's state
 is a pytree), the observation, the policy's memory (the last K - 1 z's and the GRU state) and the episode's
 key stream. Every step's keys are `fold_in(stream, t)` with t the step's index in the episode, so a branch that
-forces nothing replays the original episode exactly (tests/experiments/test_modes.py), and branches forced differently draw
-the same random numbers at the same steps: what differs between them is caused by the intervention.
+forces nothing replays the original episode exactly (tests/experiments/test_modes.py), and branches forced
+differently draw the same random numbers at the same steps: what differs between them is caused by the
+intervention.
 
 Pure-JAX envs only (the functional contract of envs_jax/core.py); `record(env_state)` says what to keep per step.
 """
