@@ -35,16 +35,10 @@ def run(out_dir, name: str, *args: str) -> dict:
     return experiment.main([*TINY, "--out-dir", str(out_dir), "--name", name, *args])
 
 
-@pytest.fixture(scope="module")
-def reference(aircombat_tiny_run):
-    """The session's uninterrupted tiny run (helpers/runs.py), with the scenarios every pool was built for."""
-    return aircombat_tiny_run
-
-
 @pytest.mark.e2e
 @pytest.mark.timeout(600)
-def test_cli_writes_every_output_and_the_replays_parse(reference):
-    out_dir, summary, _ = reference
+def test_cli_writes_every_output_and_the_replays_parse(aircombat_tiny_run):
+    out_dir, summary, _ = aircombat_tiny_run
     run_dir = out_dir / "reference"
     for name in OUTPUTS:
         assert (run_dir / name).stat().st_size > 0, name
@@ -76,8 +70,8 @@ def test_cli_writes_every_output_and_the_replays_parse(reference):
 
 @pytest.mark.e2e
 @pytest.mark.timeout(600)
-def test_training_follows_the_curriculum_and_evaluation_flies_the_armed_target(reference):
-    _, _, built = reference
+def test_training_follows_the_curriculum_and_evaluation_flies_the_armed_target(aircombat_tiny_run):
+    _, _, built = aircombat_tiny_run
     assert [scenario.name for scenario in built["training"]] == ["curriculum-pursuit", "easy"]
     assert not built["training"][0].ownship_weapons.missiles_enabled
     assert len(built["evaluation"]) == 3  # the validation pool, the test pool, the test pool again for the replays
@@ -108,8 +102,8 @@ def test_curriculum_stages_by_progress():
 
 @pytest.mark.e2e
 @pytest.mark.timeout(600)
-def test_resume_continues_to_the_uninterrupted_curves(reference, capsys, tmp_path):
-    out_dir, summary, _ = reference
+def test_resume_continues_to_the_uninterrupted_curves(aircombat_tiny_run, capsys, tmp_path):
+    out_dir, summary, _ = aircombat_tiny_run
     run(tmp_path, "resumed", "--total-steps", "32")  # 2 of the 3 chunks
     resumed = run(tmp_path, "resumed", "--total-steps", "48", "--resume")
     assert "resumed from checkpoint 2" in capsys.readouterr().out
@@ -178,9 +172,9 @@ def test_unknown_scenario_or_algo_is_a_cli_error(capsys):
 @pytest.mark.e2e
 @pytest.mark.timeout(600)
 def test_an_existing_run_needs_resume_and_a_nan_loss_stops_keeping_the_checkpoint(
-    reference, monkeypatch, capsys, tmp_path
+    aircombat_tiny_run, monkeypatch, capsys, tmp_path
 ):
-    out_dir, _, _ = reference
+    out_dir, _, _ = aircombat_tiny_run
     with pytest.raises(SystemExit) as exit_info:
         run(out_dir, "reference")
     assert exit_info.value.code == 2 and "already holds checkpoints" in capsys.readouterr().err
@@ -250,10 +244,10 @@ def test_tart_learns_to_win_faster_than_the_untrained_policy_on_a_short_easy(tmp
 
 @pytest.mark.e2e
 @pytest.mark.timeout(600)
-def test_experiments_modes_branches_the_tiny_run_by_replay(reference, tmp_path):
+def test_experiments_modes_branches_the_tiny_run_by_replay(aircombat_tiny_run, tmp_path):
     from experiments import modes
 
-    out_dir, _, _ = reference
+    out_dir, _, _ = aircombat_tiny_run
     config = modes.ModesConfig(run=(out_dir / "reference",), states=2, max_branch_time=6, steps=4, samples=4,
                                pictures=1, out_dir=tmp_path)  # fmt: skip
     (summary,) = modes.run(config)

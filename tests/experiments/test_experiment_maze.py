@@ -41,12 +41,6 @@ def start(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def reference(maze_tart_run):
-    """The session's uninterrupted tiny TART run (2 seeds on 2 devices)."""
-    return maze_tart_run
-
-
-@pytest.fixture(scope="module")
 def one_device(start):
     """The same tiny run with both seeds on 1 device."""
     return start([*TINY, "--num-devices", "1"], "one-device").finish()
@@ -59,8 +53,8 @@ def load(run_dir: Path, name: str) -> dict[str, np.ndarray]:
 
 @pytest.mark.e2e
 @pytest.mark.timeout(400)
-def test_cli_writes_every_output(reference):
-    run_dir = reference.run_dir
+def test_cli_writes_every_output(maze_tart_run):
+    run_dir = maze_tart_run.run_dir
     for name in OUTPUTS:
         assert (run_dir / name).is_file(), name
     for name in ("learning_curve.png", "heatmap.png"):
@@ -87,12 +81,12 @@ def test_cli_writes_every_output(reference):
         assert set(statistics) == {"mean", "std", "iqm", "ci_low", "ci_high", "per_seed"}
         assert statistics["ci_low"] <= statistics["iqm"] <= statistics["ci_high"]
         assert np.isclose(statistics["mean"], final[metric].mean())
-    assert "IQM 95% CI" in reference.stdout and "chunk 2/2" in reference.stdout
+    assert "IQM 95% CI" in maze_tart_run.stdout and "chunk 2/2" in maze_tart_run.stdout
 
 
 @pytest.mark.e2e
 @pytest.mark.timeout(400)
-def test_resume_continues_to_the_uninterrupted_curves(start, reference, monkeypatch, capsys):
+def test_resume_continues_to_the_uninterrupted_curves(start, maze_tart_run, monkeypatch, capsys):
     first = start([*TINY, "--total-steps", "128"], "resumed").finish()  # stops after chunk 1 (a checkpoint)
     assert load(first.run_dir, "curves.npz")["success_rate"].shape == (2, 2)
     out_dir = ["--out-dir", str(first.run_dir.parent), "--name", "resumed"]
@@ -104,7 +98,7 @@ def test_resume_continues_to_the_uninterrupted_curves(start, reference, monkeypa
     second = start([*TINY, "--resume"], "resumed").finish()
     assert "resumed from" in second.stdout and "(1 of 2 chunks done)" in second.stdout
     for name in ("curves.npz", "eval.npz", "final_metrics.npz"):
-        expected, resumed = load(reference.run_dir, name), load(second.run_dir, name)
+        expected, resumed = load(maze_tart_run.run_dir, name), load(second.run_dir, name)
         assert expected.keys() == resumed.keys()
         for key in expected:
             np.testing.assert_array_equal(resumed[key], expected[key], err_msg=f"{name}: {key}")  # bitwise
@@ -112,10 +106,10 @@ def test_resume_continues_to_the_uninterrupted_curves(start, reference, monkeypa
 
 @pytest.mark.e2e
 @pytest.mark.timeout(400)
-def test_one_and_two_devices_give_the_same_curves(reference, one_device):
+def test_one_and_two_devices_give_the_same_curves(maze_tart_run, one_device):
     one = one_device
-    assert "2 seeds on 1 cpu device(s)" in one.stdout and "2 seeds on 2 cpu device(s)" in reference.stdout
-    expected, curves = load(reference.run_dir, "curves.npz"), load(one.run_dir, "curves.npz")
+    assert "2 seeds on 1 cpu device(s)" in one.stdout and "2 seeds on 2 cpu device(s)" in maze_tart_run.stdout
+    expected, curves = load(maze_tart_run.run_dir, "curves.npz"), load(one.run_dir, "curves.npz")
     # counts and rates of the rollouts agree exactly; losses to float rounding (2 seeds vmapped on one device
     # against 1 seed per device: XLA:CPU's batched matmuls round differently, ~1e-7)
     for key in ("success_rate", "episodes", "episode_return", "option_rate", "code_perplexity", "dead_codes"):

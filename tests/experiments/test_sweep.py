@@ -34,25 +34,18 @@ def write_grid(tmp_path: Path, text: str = GRID, name: str = "grid.toml") -> Pat
     return path
 
 
-@pytest.fixture(scope="module")
-def local_sweep(sweep_smoke):
-    """The session's smoke sweep, run locally three times (helpers/runs.py: a failing cell, an interrupted one, the
-    rerun, the rerun with everything finished)."""
-    return sweep_smoke
-
-
 @pytest.mark.e2e
 @pytest.mark.timeout(1200)
-def test_a_tiny_sweep_records_a_failure_resumes_an_interrupted_cell_skips_finished_ones_and_reports(local_sweep):
-    directory = local_sweep["directory"]
-    assert local_sweep["ran"] == CELLS[:3]  # the interrupt stopped the sweep before the fourth cell
-    failure = local_sweep["failure"]
+def test_a_tiny_sweep_records_a_failure_resumes_an_interrupted_cell_skips_finished_ones_and_reports(sweep_smoke):
+    directory = sweep_smoke["directory"]
+    assert sweep_smoke["ran"] == CELLS[:3]  # the interrupt stopped the sweep before the fourth cell
+    failure = sweep_smoke["failure"]
     assert failure["error"] == "RuntimeError: injected failure" and "Traceback" in failure["traceback"]
-    assert local_sweep["states"] == dict(zip(CELLS, ["finished", "failed", "resume", "pending"], strict=True))
+    assert sweep_smoke["states"] == dict(zip(CELLS, ["finished", "failed", "resume", "pending"], strict=True))
 
-    assert local_sweep["rerun"] == CELLS[1:]  # the finished cell is skipped, the failed one retried
-    assert "resumed from checkpoint 1" in local_sweep["output"] and "maze-easy-hppo: finished" in local_sweep["output"]
-    assert set(local_sweep["result"]["cells"].values()) == {"finished"}
+    assert sweep_smoke["rerun"] == CELLS[1:]  # the finished cell is skipped, the failed one retried
+    assert "resumed from checkpoint 1" in sweep_smoke["output"] and "maze-easy-hppo: finished" in sweep_smoke["output"]
+    assert set(sweep_smoke["result"]["cells"].values()) == {"finished"}
     assert not (directory / "maze-easy-tart-no-rep" / "failure.json").exists()
 
     report = json.loads((directory / "report.json").read_text())
@@ -64,14 +57,14 @@ def test_a_tiny_sweep_records_a_failure_resumes_an_interrupted_cell_skips_finish
     assert table["mean"] == summary["test"]["success"]["mean"] and table["paper_mean"] == 0.746
     markdown = (directory / "report.md").read_text()
     assert "1 seeds" in markdown and "rliable (maze): not computed" in markdown
-    assert local_sweep["third"] == []  # everything finished: nothing runs, the report is rewritten
+    assert sweep_smoke["third"] == []  # everything finished: nothing runs, the report is rewritten
 
 
 @pytest.mark.e2e
 @pytest.mark.timeout(1200)
-def test_the_same_sweep_as_ray_tasks_gives_the_same_numbers(local_sweep, tmp_path):
+def test_the_same_sweep_as_ray_tasks_gives_the_same_numbers(sweep_smoke, tmp_path):
     ray = pytest.importorskip("ray")
-    config = dataclasses.replace(local_sweep["config"], out_dir=str(tmp_path / "runs"), ray_address="local")
+    config = dataclasses.replace(sweep_smoke["config"], out_dir=str(tmp_path / "runs"), ray_address="local")
     ray.init(num_cpus=2, include_dashboard=False, object_store_memory=80 * 2**20, log_to_driver=False)
     try:
         result = sweep.run(config, run_cell=lambda cell: pytest.fail("a Ray sweep ran a cell in the driver"))
@@ -79,7 +72,7 @@ def test_the_same_sweep_as_ray_tasks_gives_the_same_numbers(local_sweep, tmp_pat
         ray.shutdown()
     assert set(result["cells"].values()) == {"finished"}
     for cell in CELLS:  # a killed, resumed cell on the local path, a straight run here: the same numbers
-        with np.load(local_sweep["directory"] / cell / "final_metrics.npz") as local, \
+        with np.load(sweep_smoke["directory"] / cell / "final_metrics.npz") as local, \
                 np.load(tmp_path / "runs" / "smoke" / cell / "final_metrics.npz") as remote:  # fmt: skip
             assert set(local) == set(remote)
             for name in local:
