@@ -30,7 +30,7 @@ def untrained():
     train = resolve(preset_config("tiny", layered=False)).train
     env, params = maze.make("easy", split="test")
     init, _ = ppo.make_train(train, env, params)
-    return train, env, params, init(jax.random.PRNGKey(3)).params
+    return train, env, params, jax.jit(init)(jax.random.PRNGKey(3)).params  # jitted: op by op, 200 programs
 
 
 @pytest.mark.timeout(300)
@@ -60,7 +60,7 @@ ACT = jax.jit(tart.act, static_argnums=(0, 7))
 def test_forcing_a_code_changes_only_what_pi_c_and_v_c_receive(untrained):
     train, env, params, agent_params = untrained
     agent = ppo.make_agent(train, env)
-    obs, _ = jax.vmap(env.reset, (0, None))(jax.random.split(jax.random.PRNGKey(1), 5), params)
+    obs, _ = jax.jit(jax.vmap(env.reset, (0, None)))(jax.random.split(jax.random.PRNGKey(1), 5), params)
     z_past, torso = jnp.zeros((5, train.history_len - 1, train.state_dim)), tart.initial_torso_state(train, 5)
     starts, key = jnp.ones(5, bool), jax.random.PRNGKey(2)
     own = ACT(agent, agent_params, obs, z_past, torso, starts, key, True)
@@ -73,16 +73,22 @@ def test_forcing_a_code_changes_only_what_pi_c_and_v_c_receive(untrained):
     expected_code = jnp.where((codes >= 0)[:, None], codebook[jnp.maximum(codes, 0)], own["code"])
     np.testing.assert_array_equal(forced["code"], expected_code)
     np.testing.assert_array_equal(forced["code_index"], jnp.where(codes >= 0, codes, own["code_index"]))
-    z = agent.apply(agent_params, obs, method=tart.Agent.encode)
-    pi_c = tart.continuous_policy(agent, agent_params, z, own["option"], expected_code)
-    np.testing.assert_allclose(forced["continuous"], pi_c.squash(pi_c.mean), rtol=1e-6, atol=1e-7)
+
+    @jax.jit  # one program: op by op the encoder and pi_c compiled some 150 small ones
+    def mean_action(agent_params, obs, option, code):
+        z = agent.apply(agent_params, obs, method=tart.Agent.encode)
+        pi_c = tart.continuous_policy(agent, agent_params, z, option, code)
+        return pi_c.squash(pi_c.mean)
+
+    mean = mean_action(agent_params, obs, own["option"], expected_code)
+    np.testing.assert_allclose(forced["continuous"], mean, rtol=1e-6, atol=1e-7)
     np.testing.assert_array_equal(forced["continuous"][4], own["continuous"][4])  # -1 forces nothing
 
 
 def test_forcing_an_option_obeys_the_mask(untrained):
     train, env, params, agent_params = untrained
     agent = ppo.make_agent(train, env)
-    obs, _ = jax.vmap(env.reset, (0, None))(jax.random.split(jax.random.PRNGKey(1), 3), params)
+    obs, _ = jax.jit(jax.vmap(env.reset, (0, None)))(jax.random.split(jax.random.PRNGKey(1), 3), params)
     obs = {**obs, "action_mask": jnp.array([[True, False, True]] * 3)}  # Penetration spent, Boost left
     z_past, torso = jnp.zeros((3, train.history_len - 1, train.state_dim)), tart.initial_torso_state(train, 3)
     args = (agent, agent_params, obs, z_past, torso, jnp.ones(3, bool), jax.random.PRNGKey(0), True)

@@ -19,7 +19,7 @@ def count(params) -> int:
 
 def maze_batch(batch: int = 6):
     env, params = maze.make("easy")
-    obs, _ = jax.vmap(env.reset, (0, None))(jax.random.split(jax.random.PRNGKey(0), batch), params)
+    obs, _ = jax.jit(jax.vmap(env.reset, (0, None)))(jax.random.split(jax.random.PRNGKey(0), batch), params)
     return obs
 
 
@@ -28,8 +28,8 @@ def test_state_encoder_on_maze_observations_keeps_leading_axes():
     encoder = networks.StateEncoder(channels=8, num_blocks=1, state_dim=32)
     local = jnp.stack([obs["local"], obs["local"]])  # (2, 6, 2, 11, 11): time x batch
     vector = jnp.stack([obs["vector"], obs["vector"]])
-    variables = encoder.init(jax.random.PRNGKey(0), (local,), (vector,))
-    z = encoder.apply(variables, (local,), (vector,))
+    variables = jax.jit(encoder.init)(jax.random.PRNGKey(0), (local,), (vector,))
+    z = jax.jit(encoder.apply)(variables, (local,), (vector,))
     assert z.shape == (2, 6, 32) and bool(jnp.isfinite(z).all())
     np.testing.assert_allclose(z[0], z[1], rtol=1e-6)
 

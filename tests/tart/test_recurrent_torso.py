@@ -35,18 +35,24 @@ def test_the_loss_reruns_the_gru_to_the_rollout_policy_and_values(probe_rollouts
     assert transition.torso_state.shape == (config.rollout_steps, config.num_envs, config.gru_hidden)
     assert 0 < int(transition.episode_start.sum()) < transition.episode_start.size
     agent = parts.agent
-    z = agent.apply(runner.params, transition.obs, method=tart.Agent.encode)
-    x = tart.torso_sequence(agent, runner.params, z, transition.torso_state, transition.episode_start)
-    value_d, value_c = agent.apply(runner.params, x, transition.option, transition.code, method=tart.Agent.values)
+
+    @jax.jit  # one program: op by op the check compiled some 300 small ones
+    def rerun(params, data):
+        transition = data["transition"]
+        z = agent.apply(params, transition.obs, method=tart.Agent.encode)
+        values = lambda starts: agent.apply(  # noqa: E731
+            params, tart.torso_sequence(agent, params, z, transition.torso_state, starts), transition.option,
+            transition.code, method=tart.Agent.values,
+        )  # fmt: skip
+        batch = jax.tree.map(lambda a: a[:, : config.envs_per_minibatch], data)
+        _, (metrics, _) = parts.loss_fn(params, batch, jnp.float32(1.0), jax.random.PRNGKey(0))
+        # without the restarts the same rerun gives other values (the check is not vacuous)
+        return values(transition.episode_start), values(jnp.zeros_like(transition.episode_start))[0], metrics
+
+    (value_d, value_c), stale, metrics = rerun(runner.params, data)
     np.testing.assert_allclose(value_d, transition.value_d, atol=1e-5)
     np.testing.assert_allclose(value_c, transition.value_c, atol=1e-5)
-    # not vacuous: without the restarts the same rerun gives other values
-    carried = tart.torso_sequence(agent, runner.params, z, transition.torso_state,
-                                  jnp.zeros_like(transition.episode_start))  # fmt: skip
-    stale, _ = agent.apply(runner.params, carried, transition.option, transition.code, method=tart.Agent.values)
-    assert float(jnp.max(jnp.abs(stale - transition.value_d))) > 1e-3
-    batch = jax.tree.map(lambda a: a[:, : config.envs_per_minibatch], data)
-    _, (metrics, _) = parts.loss_fn(runner.params, batch, jnp.float32(1.0), jax.random.PRNGKey(0))
+    assert float(np.max(np.abs(stale - transition.value_d))) > 1e-3
     assert abs(float(metrics["approx_kl_discrete"])) < 1e-6 and abs(float(metrics["approx_kl_continuous"])) < 1e-5
 
 
@@ -54,14 +60,15 @@ def test_the_gru_state_restarts_where_an_episode_starts(probe_rollouts):
     config, parts, runner, data = probe_rollouts
     transition = data["transition"]
     agent = parts.agent
-    z = agent.apply(runner.params, transition.obs, method=tart.Agent.encode)
+    z = jax.jit(lambda p, obs: agent.apply(p, obs, method=tart.Agent.encode))(runner.params, transition.obs)
+    features = jax.jit(lambda p, z, state, start: agent.apply(p, z, state, start, method=tart.Agent.features)[1])
     # feeding any state at an episode's first step gives the state a fresh episode gets
     noise = jax.random.normal(jax.random.PRNGKey(1), transition.torso_state[0].shape)
     start = jnp.ones(z.shape[1], bool)
-    fresh = agent.apply(runner.params, z[0], jnp.zeros_like(noise), start, method=tart.Agent.features)[1]
-    reset = agent.apply(runner.params, z[0], noise, start, method=tart.Agent.features)[1]
+    fresh = features(runner.params, z[0], jnp.zeros_like(noise), start)
+    reset = features(runner.params, z[0], noise, start)
     np.testing.assert_array_equal(fresh, reset)
-    kept = agent.apply(runner.params, z[0], noise, ~start, method=tart.Agent.features)[1]
+    kept = features(runner.params, z[0], noise, ~start)
     assert float(jnp.max(jnp.abs(kept - fresh))) > 1e-3
 
 
@@ -69,10 +76,12 @@ def test_gradients_reach_the_gru(probe_rollouts):
     # (training end to end with the GRU: the air-combat tiny run in tests/experiments/test_experiment_aircombat.py)
     config, parts, runner, data = probe_rollouts
     batch = jax.tree.map(lambda a: a[:, : config.envs_per_minibatch], data)
-    grads = jax.grad(lambda p: parts.loss_fn(p, batch, jnp.float32(1.0), jax.random.PRNGKey(0))[0])(runner.params)
+    grads = jax.jit(jax.grad(lambda p: parts.loss_fn(p, batch, jnp.float32(1.0), jax.random.PRNGKey(0))[0]))(
+        runner.params
+    )  # jitted: op by op it compiled some 300 small programs
     torso = grads["params"]["torso"]
     assert set(torso) == {"GRUCell_0"}
-    assert all(float(jnp.sum(jnp.abs(g))) > 0 for g in jax.tree.leaves(torso))
+    assert all(float(np.sum(np.abs(g))) > 0 for g in jax.tree.leaves(torso))
 
 
 def test_without_a_gru_the_carried_state_is_empty():

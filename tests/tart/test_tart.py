@@ -126,35 +126,46 @@ def test_solves_the_vector_only_box_bandit_from_the_spec_alone(algo):
 
 def test_the_stored_code_and_log_probs_are_reproduced_by_the_loss(easy_rollouts):
     # with the rollout's params the recomputed contexts pick the stored codes (also across the rollout
-    # boundary, from the carried observations) and every PPO ratio is exactly 1
+    # boundary, from the carried observations) and every PPO ratio is exactly 1 (one jitted program: run op by
+    # op, the same check compiled some 300 small programs)
     config, parts, runner, data = easy_rollouts
-    transition = data["transition"]
     agent, k = parts.agent, config.history_len
-    z_ext = agent.apply(runner.params, data["obs_ext"], method=tart.Agent.encode)
-    windows, _ = segments.history_windows(
-        z_ext[k - 1 :], transition.done, k, initial_history=z_ext[: k - 1], initial_done=data["done_ext"][: k - 1]
-    )
-    code, index = tart.select_code(agent, runner.params, windows, transition.option)
-    np.testing.assert_array_equal(index, transition.code_index)
-    np.testing.assert_allclose(code, transition.code, atol=1e-6)
+
+    @jax.jit
+    def recompute(params, data):
+        transition = data["transition"]
+        z_ext = agent.apply(params, data["obs_ext"], method=tart.Agent.encode)
+        windows, _ = segments.history_windows(z_ext[k - 1 :], transition.done, k, initial_history=z_ext[: k - 1],
+                                              initial_done=data["done_ext"][: k - 1])  # fmt: skip
+        code, index = tart.select_code(agent, params, windows, transition.option)
+        batch = jax.tree.map(lambda x: x[:, : config.envs_per_minibatch], data)
+        _, (metrics, _) = parts.loss_fn(params, batch, jnp.float32(1.0), jax.random.PRNGKey(0))
+        return code, index, metrics
+
+    code, index, metrics = recompute(runner.params, data)
+    np.testing.assert_array_equal(index, data["transition"].code_index)
+    np.testing.assert_allclose(code, data["transition"].code, atol=1e-6)
     assert len(np.unique(np.asarray(index))) > 1  # the check is not vacuous
-    batch = jax.tree.map(lambda x: x[:, : config.envs_per_minibatch], data)
-    _, (metrics, _) = parts.loss_fn(runner.params, batch, jnp.float32(1.0), jax.random.PRNGKey(0))
     assert abs(float(metrics["approx_kl_discrete"])) < 1e-6 and abs(float(metrics["approx_kl_continuous"])) < 1e-5
 
 
 def test_gradient_routing_of_the_fused_loss(easy_rollouts):
     config, parts, runner, data = easy_rollouts
     batch = jax.tree.map(lambda x: x[:, : config.envs_per_minibatch], data)
+    term_sets = (("rl",), ("nce",), ("vq",), ("rl", "nce", "vq"))
 
-    def grads(terms):
-        loss_fn = ppo.make_loss_fn(config, parts.agent, terms)
-        return jax.grad(lambda p: loss_fn(p, batch, jnp.float32(1.0), jax.random.PRNGKey(0))[0])(runner.params)
+    @jax.jit  # the four gradients in one program (op by op they compiled some 300 small ones)
+    def all_grads(params):
+        def grads(terms):
+            loss_fn = ppo.make_loss_fn(config, parts.agent, terms)
+            return jax.grad(lambda p: loss_fn(p, batch, jnp.float32(1.0), jax.random.PRNGKey(0))[0])(params)
+
+        return [grads(terms) for terms in term_sets]
 
     def norm(tree, module):
-        return float(sum(jnp.sum(jnp.square(leaf)) for leaf in jax.tree.leaves(tree["params"][module])))
+        return float(sum(np.sum(np.square(leaf)) for leaf in jax.tree.leaves(tree["params"][module])))
 
-    rl, nce, vq = grads(("rl",)), grads(("nce",)), grads(("vq",))
+    rl, nce, vq, fused = jax.tree.map(np.asarray, all_grads(runner.params))
     # L_RL sees the stored code as data: nothing reaches the codebook or the representation modules
     for module in ("codebook", "context_projector", "future_projector", "similarity", "psi_d", "psi_c", "decoder"):
         assert norm(rl, module) == 0.0, module
@@ -170,7 +181,6 @@ def test_gradient_routing_of_the_fused_loss(easy_rollouts):
     for module in ("future_projector", "similarity", "actor", "critic"):
         assert norm(vq, module) == 0.0, module
     # the fused loss's gradient is the sum of the three
-    fused = grads(("rl", "nce", "vq"))
     chex.assert_trees_all_close(fused, jax.tree.map(lambda a, b, c: a + b + c, rl, nce, vq), atol=1e-5)
 
 
@@ -183,18 +193,21 @@ def test_reversed_hard_negatives_enter_l_nce_and_keep_its_gradient_routing(easy_
     batch = jax.tree.map(lambda x: x[:, : config.envs_per_minibatch], data)
     hard_config = dataclasses.replace(config, nce_hard_negatives="reversed").validate()
 
-    def nce(config):
-        loss_fn = ppo.make_loss_fn(config, parts.agent.clone(config=config), ("nce",))
-        value = lambda p: loss_fn(p, batch, jnp.float32(1.0), jax.random.PRNGKey(0))  # noqa: E731
-        (loss, (metrics, *_)), grads = jax.value_and_grad(value, has_aux=True)(runner.params)
-        return float(metrics["loss_nce"]), grads
+    @jax.jit  # both losses in one program (op by op they compiled some 400 small ones)
+    def both(params):
+        def nce(config):
+            loss_fn = ppo.make_loss_fn(config, parts.agent.clone(config=config), ("nce",))
+            value = lambda p: loss_fn(p, batch, jnp.float32(1.0), jax.random.PRNGKey(0))  # noqa: E731
+            (loss, (metrics, *_)), grads = jax.value_and_grad(value, has_aux=True)(params)
+            return metrics["loss_nce"], grads
 
-    plain_loss, plain_grads = nce(config)
-    hard_loss, hard_grads = nce(hard_config)
+        return nce(config), nce(hard_config)
+
+    (plain_loss, plain_grads), (hard_loss, hard_grads) = jax.tree.map(np.asarray, both(runner.params))
     assert hard_loss > plain_loss
     for module in plain_grads["params"]:
-        plain = float(sum(jnp.sum(jnp.square(leaf)) for leaf in jax.tree.leaves(plain_grads["params"][module])))
-        hard = float(sum(jnp.sum(jnp.square(leaf)) for leaf in jax.tree.leaves(hard_grads["params"][module])))
+        plain = float(sum(np.sum(np.square(leaf)) for leaf in jax.tree.leaves(plain_grads["params"][module])))
+        hard = float(sum(np.sum(np.square(leaf)) for leaf in jax.tree.leaves(hard_grads["params"][module])))
         assert (plain > 0) == (hard > 0), module
     with pytest.raises(ValueError, match="nce_hard_negatives must be one of"):
         config_for("tart", nce_hard_negatives="shuffled")
@@ -250,15 +263,15 @@ def test_what_pi_c_and_v_c_are_conditioned_on(algo, reads_option, reads_code):
     env, env_params = maze.make("easy")
     config = config_for(algo, **SMALL)
     agent = ppo.make_agent(config, env)
-    obs, _ = jax.vmap(env.reset, (0, None))(jax.random.split(jax.random.key(0), 4), env_params)
-    params = agent.init(jax.random.key(1), obs)
-    z = agent.apply(params, obs, method=tart.Agent.encode)
+    obs, _ = jax.jit(jax.vmap(env.reset, (0, None)))(jax.random.split(jax.random.key(0), 4), env_params)
+    params = jax.jit(agent.init)(jax.random.key(1), obs)
+    z = jax.jit(lambda params, obs: agent.apply(params, obs, method=tart.Agent.encode))(params, obs)
     code_width = config.code_dim if reads_code else 0
     code = jax.random.normal(jax.random.key(2), (4, code_width))
-    outputs = lambda option, code: (  # noqa: E731
+    outputs = jax.jit(lambda option, code: (  # jitted: op by op the check compiled some 160 small programs
         *agent.apply(params, z, option, code, method=tart.Agent.continuous_params),
         agent.apply(params, z, option, code, method=tart.Agent.values)[1],
-    )
+    ))  # fmt: skip
     base = outputs(jnp.zeros(4, jnp.int32), code)
     other_option = outputs(jnp.full(4, 2, jnp.int32), code)
     assert any(not np.allclose(a, b) for a, b in zip(base, other_option, strict=True)) == reads_option
@@ -300,19 +313,27 @@ def test_grouped_info_nce_is_the_count_weighted_mean_of_per_block_info_nce():
     valid = jax.random.bernoulli(keys[3], 0.8, (num_steps, num_envs))
     ids, w = segments.episode_ids(done), jnp.eye(dim) * 0.7
 
+    # each side jitted whole: op by op the check compiled some 200 small programs
     def direct(columns):
-        n = len(columns)
-        positives = segments.segment_positive_mask(num_steps, n, ids[:, columns], valid[:, columns], 1)
-        flat = segments.flatten_time_env
-        loss, aux = losses.info_nce(flat(h[:, columns]), flat(p[:, columns]), w, 0.1, positives,
-                                    jnp.ravel(valid[:, columns]))  # fmt: skip
+        @jax.jit
+        def loss_of_columns():
+            n = len(columns)
+            positives = segments.segment_positive_mask(num_steps, n, ids[:, columns], valid[:, columns], 1)
+            flat = segments.flatten_time_env
+            return losses.info_nce(flat(h[:, columns]), flat(p[:, columns]), w, 0.1, positives,
+                                   jnp.ravel(valid[:, columns]))  # fmt: skip
+
+        loss, aux = loss_of_columns()
         return float(loss), float(aux["num_valid"])
 
+    def grouped(config):
+        return jax.jit(lambda: tart.grouped_info_nce(h, p, valid, ids, w, config, jax.random.PRNGKey(1)))()
+
     whole = config_for("tart", nce_envs=4, temperature=0.1)
-    loss, aux = tart.grouped_info_nce(h, p, valid, ids, w, whole, jax.random.PRNGKey(1))
+    loss, aux = grouped(whole)
     assert float(loss) == pytest.approx(direct([0, 1, 2, 3])[0], rel=1e-5)
     halves = config_for("tart", nce_envs=2, temperature=0.1)
-    loss, aux = tart.grouped_info_nce(h, p, valid, ids, w, halves, jax.random.PRNGKey(1))
+    loss, aux = grouped(halves)
     (first, n_first), (second, n_second) = direct([0, 1]), direct([2, 3])
     assert float(loss) == pytest.approx((first * n_first + second * n_second) / (n_first + n_second), rel=1e-5)
     assert float(aux["num_valid"]) == n_first + n_second

@@ -18,7 +18,7 @@ def random_rollout(env, params, key, num_envs, num_steps):
     """A jitted vmapped rollout under uniform random hybrid actions; returns stacked per-step outputs."""
 
     def run(key):
-        obs, state = jax.vmap(env.reset, (0, None))(jax.random.split(key, num_envs), params)
+        obs, state = jax.jit(jax.vmap(env.reset, (0, None)))(jax.random.split(key, num_envs), params)
 
         def body(state, key):
             k_option, k_heading, k_step = jax.random.split(key, 3)
@@ -91,7 +91,7 @@ def test_step_compiles_once(difficulty):
     chex.clear_trace_counter()
     env, params = maze.make(difficulty)
     step = jax.jit(chex.assert_max_traces(env.step, n=1))
-    obs, state = env.reset(jax.random.PRNGKey(0), params)
+    obs, state = jax.jit(env.reset)(jax.random.PRNGKey(0), params)
     key = jax.random.PRNGKey(1)
     for t in range(30):
         key, sub = jax.random.split(key)
@@ -179,7 +179,7 @@ def test_bad_options_raise_clear_errors():
 
 def test_sampled_starts_and_goals_respect_the_minimum_distance():
     env, params = maze.make("medium", split="val")
-    obs, states = jax.vmap(env.reset, (0, None))(jax.random.split(jax.random.PRNGKey(0), 2000), params)
+    obs, states = jax.jit(jax.vmap(env.reset, (0, None)))(jax.random.split(jax.random.PRNGKey(0), 2000), params)
     width = env.width
     start = states.agent_pos[:, 0] * width + states.agent_pos[:, 1]
     goal = states.goal[:, 0] * width + states.goal[:, 1]
@@ -188,7 +188,7 @@ def test_sampled_starts_and_goals_respect_the_minimum_distance():
     assert len(np.unique(np.asarray(states.layout))) == 10
     # background agents on Hard: distinct cells, off the start and goal
     env, params = maze.make("hard")
-    _, states = jax.vmap(env.reset, (0, None))(jax.random.split(jax.random.PRNGKey(1), 500), params)
+    _, states = jax.jit(jax.vmap(env.reset, (0, None)))(jax.random.split(jax.random.PRNGKey(1), 500), params)
     cells = np.concatenate([states.agent_pos[:, None], states.goal[:, None], states.background_pos], axis=1)
     flat = cells[..., 0] * 20 + cells[..., 1]
     assert all(len(set(row)) == row.size for row in flat)
@@ -200,7 +200,7 @@ def test_sampled_starts_and_goals_respect_the_minimum_distance():
 def test_background_placement_on_a_crowded_map_with_fixed_agents():
     # 7 free cells for start, goal, 2 fixed and 3 sampled agents: every cell is taken, none twice
     env, params = maze.from_ascii(["#B.#", "B..#", "..##"], num_background_agents=5)
-    _, states = jax.vmap(env.reset, (0, None))(jax.random.split(jax.random.PRNGKey(2), 300), params)
+    _, states = jax.jit(jax.vmap(env.reset, (0, None)))(jax.random.split(jax.random.PRNGKey(2), 300), params)
     cells = np.concatenate([states.agent_pos[:, None], states.goal[:, None], states.background_pos], axis=1)
     flat = np.asarray(cells[..., 0] * 4 + cells[..., 1])
     assert all(len(set(row)) == 7 for row in flat)

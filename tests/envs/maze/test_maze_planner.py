@@ -57,10 +57,10 @@ def test_an_agent_out_of_sight_does_not_change_the_plan():
 def test_deviation_plan_equals_the_static_plan_without_visible_agents():
     env, params = maze.make("hard")
     _, static_params = maze.make("hard", num_background_agents=0)  # the same layouts, 20-step drawings
-    _, states = jax.vmap(env.reset, (0, None))(jax.random.split(jax.random.PRNGKey(0), 512), params)
+    _, states = jax.jit(jax.vmap(env.reset, (0, None)))(jax.random.split(jax.random.PRNGKey(0), 512), params)
     far = jnp.full((512, 8, 2), -100, jnp.int32)  # background agents out of sight
-    deviation = jax.vmap(lambda s, bg: planner.deviation_plan(params, s.layout, s.agent_pos, s.goal, bg, 5))
-    static = jax.vmap(lambda s: planner.static_plan(static_params, s.layout, s.agent_pos, s.goal, 5))
+    deviation = jax.jit(jax.vmap(lambda s, bg: planner.deviation_plan(params, s.layout, s.agent_pos, s.goal, bg, 5)))
+    static = jax.jit(jax.vmap(lambda s: planner.static_plan(static_params, s.layout, s.agent_pos, s.goal, 5)))
     (waypoints, drawing), (static_waypoints, static_drawing) = deviation(states, far), static(states)
     np.testing.assert_array_equal(np.asarray(waypoints), np.asarray(static_waypoints))
     np.testing.assert_array_equal(np.asarray(drawing), np.asarray(static_drawing))
@@ -70,12 +70,13 @@ def test_window_bellman_ford_matches_a_dijkstra_reference():
     """With enough sweeps the window field equals Dijkstra's cost-aware distances inside the window
     (the ring holds static distances, as the planner documents)."""
     env, params = maze.make("hard", planner_sweeps=121)
-    _, states = jax.vmap(env.reset, (0, None))(jax.random.split(jax.random.PRNGKey(1), 8), params)
+    _, states = jax.jit(jax.vmap(env.reset, (0, None)))(jax.random.split(jax.random.PRNGKey(1), 8), params)
+    window_field = jax.jit(
+        lambda s: planner.window_field(params, s.layout, s.agent_pos, s.goal, s.background_pos, 5, 121)
+    )
     for k in range(8):
         state = jax.tree.map(lambda x, k=k: x[k], states)
-        field, cost = planner.window_field(
-            params, state.layout, state.agent_pos, state.goal, state.background_pos, 5, 121
-        )
+        field, cost = window_field(state)
         field, cost = np.asarray(field), np.asarray(cost)
         expected = _dijkstra_window(field, cost, state)
         inner = slice(1, -1)

@@ -37,12 +37,17 @@ def hppo_agent(algo: str = "hppo", hidden: int = 64):
 
 def random_params(agent, seed: int = 0, scale: float = 0.3):
     obs = {"features": jnp.zeros((1, OBS_DIM)), "action_mask": jnp.ones((1, 4), bool)}
-    params = agent.init(jax.random.PRNGKey(seed), obs)
-    # non-zero biases and larger weights, so that every term of the forward pass shows in the outputs
-    leaves, tree = jax.tree.flatten(params)
-    keys = jax.random.split(jax.random.PRNGKey(seed + 1), len(leaves))
-    noise = [scale * jax.random.normal(k, leaf.shape) for leaf, k in zip(leaves, keys, strict=True)]
-    return jax.tree.unflatten(tree, [leaf + n for leaf, n in zip(leaves, noise, strict=True)])
+
+    @jax.jit  # one program: op by op the init and the noise compiled some 70 small ones
+    def noisy_init():
+        params = agent.init(jax.random.PRNGKey(seed), obs)
+        # non-zero biases and larger weights, so that every term of the forward pass shows in the outputs
+        leaves, tree = jax.tree.flatten(params)
+        keys = jax.random.split(jax.random.PRNGKey(seed + 1), len(leaves))
+        noise = [scale * jax.random.normal(k, leaf.shape) for leaf, k in zip(leaves, keys, strict=True)]
+        return jax.tree.unflatten(tree, [leaf + n for leaf, n in zip(leaves, noise, strict=True)])
+
+    return noisy_init()
 
 
 def random_observations(n: int, seed: int = 0):
@@ -68,19 +73,25 @@ def test_numpy_policy_equals_the_flax_policy():
     obs, mask = random_observations(256)
     logits, mean, log_std = policy.heads(obs, mask)
     flax_obs = {"features": jnp.asarray(obs), "action_mask": jnp.asarray(mask)}
-    z = agent.apply(params, flax_obs, method=tart.Agent.encode)
-    flax_logits = agent.apply(params, z, method=tart.Agent.discrete_logits)
-    flax_mean, flax_log_std = agent.apply(params, z, jnp.zeros(256, jnp.int32), jnp.zeros((256, 0)),
-                                          method=tart.Agent.continuous_params)  # fmt: skip
+
+    @jax.jit  # one program: op by op the forward pass compiled some 50 small ones
+    def heads(params, flax_obs):
+        z = agent.apply(params, flax_obs, method=tart.Agent.encode)
+        flax_logits = agent.apply(params, z, method=tart.Agent.discrete_logits)
+        return flax_logits, *agent.apply(params, z, jnp.zeros(256, jnp.int32), jnp.zeros((256, 0)),
+                                         method=tart.Agent.continuous_params)  # fmt: skip
+
+    flax_logits, flax_mean, flax_log_std = heads(params, flax_obs)
     np.testing.assert_allclose(logits[mask], np.asarray(flax_logits)[mask], rtol=1e-4, atol=1e-4)
     assert np.all(logits[~mask] == learned_pilot.MASKED_LOGIT)
     np.testing.assert_allclose(mean, flax_mean, rtol=1e-4, atol=1e-4)
     np.testing.assert_allclose(log_std, np.clip(flax_log_std, -5.0, 2.0), rtol=1e-4, atol=1e-4)
     assert np.ptp(log_std) > 0.1 and np.ptp(mean) > 0.1  # the comparison is not between constants
     # the greedy decision equals tart.act's deterministic one (argmax a_d, the squashed mean a_c in [0, 1]^4)
-    acted = tart.act(agent, params, flax_obs, jnp.zeros((256, agent.config.history_len - 1, 48)),
-                     tart.initial_torso_state(agent.config, 256), jnp.ones(256, bool), jax.random.PRNGKey(0),
-                     deterministic=True)  # fmt: skip
+    acted = jax.jit(tart.act, static_argnums=(0, 7))(
+        agent, params, flax_obs, jnp.zeros((256, agent.config.history_len - 1, 48)),
+        tart.initial_torso_state(agent.config, 256), jnp.ones(256, bool), jax.random.PRNGKey(0), True,
+    )  # fmt: skip
     greedy = [policy.act(o, m, None) for o, m in zip(obs, mask, strict=True)]
     np.testing.assert_array_equal([g[0] for g in greedy], np.asarray(acted["option"]))
     np.testing.assert_allclose(np.stack([g[1] for g in greedy]), acted["continuous"], rtol=1e-4, atol=1e-5)
