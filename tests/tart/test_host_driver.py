@@ -6,6 +6,7 @@ from __future__ import annotations
 import jax
 import numpy as np
 import pytest
+from test_reproducibility import CONFIG as GOLDEN_RUN
 from train_helpers import seed_keys, train, train_seeds
 
 import envs_jax.maze as maze
@@ -20,12 +21,13 @@ SMALL = dict(num_envs=16, rollout_steps=8, updates_per_chunk=4, num_epochs=2, nu
 
 
 def test_host_driver_on_the_maze_gives_the_device_driver_metrics():
-    # TART: its carry holds the most (the K - 1 z's, the carried observations, the codes); H-PPO's path is a subset
+    # TART: its carry holds the most (the K - 1 z's, the carried observations, the codes); H-PPO's path is a subset.
+    # The golden run's settings and seed: the device run is test_reproducibility's programs (the session's cache)
     env, params = maze.make("easy")
-    config = config_for("tart", **SMALL)
-    device_state, device_metrics = train(env, params, config, seed=3)
+    config = config_for("tart", **GOLDEN_RUN)
+    device_state, device_metrics = train(env, params, config, seed=0)
     init, update, *_ = make_host_train(config, JaxEnvOnHost(env, params, config.num_envs))
-    learner, carry = init(jax.random.PRNGKey(3))
+    learner, carry = init(jax.random.PRNGKey(0))
     history = []
     for _ in range(config.updates_per_chunk):
         learner, carry, metrics = update(learner, carry)

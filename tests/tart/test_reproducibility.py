@@ -45,7 +45,8 @@ def short_run() -> dict[str, list[float]]:
 
     env, params = maze.make("easy")
     init, update_chunk = ppo.make_train(config_for("tart", **CONFIG), env, params)
-    _, metrics = jax.jit(lambda key: update_chunk(init(key)))(jax.random.PRNGKey(0))
+    # jitted apart, as train_helpers.train does: test_host_driver's device run is then these same two programs
+    _, metrics = jax.jit(update_chunk)(jax.jit(init)(jax.random.PRNGKey(0)))
     return {name: np.asarray(metrics[name], np.float64).tolist() for name in METRICS}
 
 
