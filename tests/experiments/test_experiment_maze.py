@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 from paths import REPOSITORY
 from runs import MAZE_TINY as TINY
-from runs import MazeRun
+from runs import ExperimentRun
 
 import envs_jax.maze as maze
 from experiments import checkpointing, config_layers, reporting
@@ -35,9 +35,9 @@ OUTPUTS = (
 
 @pytest.fixture(scope="module")
 def start(tmp_path_factory):
-    """start(args, name) -> MazeRun, this module's own runs under one out_dir."""
+    """start(args, name) -> ExperimentRun, this module's own runs under one out_dir."""
     out_dir = tmp_path_factory.mktemp("runs")
-    return lambda args, name: MazeRun(args, out_dir / name)
+    return lambda args, name: ExperimentRun(args, out_dir / name)
 
 
 @pytest.fixture(scope="module")

@@ -29,23 +29,23 @@ MAZE_TINY = ["--preset", "tiny", "--seeds", "2"]  # 2 chunks of 2 updates of 8 e
 AIRCOMBAT_TINY = ["--preset", "tiny", "--seeds", "2"]  # 3 chunks of 1 update of 2 envs x 8 steps, val every chunk
 
 
-class MazeRun:
-    """`python -m experiments.maze` started in a subprocess on `devices` forced CPU devices; `finish()` waits for it.
-    The subprocess inherits the session's compilation cache (conftest.py)."""
+class ExperimentRun:
+    """`python -m experiments.maze` (or another experiment `module`) started in a subprocess on `devices` forced CPU
+    devices; `finish()` waits for it. The subprocess inherits the session's compilation cache (conftest.py)."""
 
-    def __init__(self, args: list[str], run_dir: Path, devices: int = 2):
+    def __init__(self, args: list[str], run_dir: Path, devices: int = 2, module: str = "experiments.maze"):
         environment = os.environ | {
             "XLA_FLAGS": experiments.default_xla_flags({"TART_CPU_DEVICES": str(devices)}),
             "JAX_PLATFORMS": "cpu",
         }
-        command = [sys.executable, "-m", "experiments.maze", *args, "--out-dir", str(run_dir.parent)]
+        command = [sys.executable, "-m", module, *args, "--out-dir", str(run_dir.parent)]
         self.run_dir = run_dir
         self.process = subprocess.Popen(
             [*command, "--name", run_dir.name], cwd=REPOSITORY, env=environment, stdout=subprocess.PIPE,
             stderr=subprocess.PIPE, text=True,
         )  # fmt: skip
 
-    def finish(self, timeout: float = 300) -> MazeRun:
+    def finish(self, timeout: float = 300) -> ExperimentRun:
         try:
             self.stdout, self.stderr = self.process.communicate(timeout=timeout)
         finally:
@@ -60,10 +60,30 @@ class MazeRun:
             self.process.wait()
 
 
+def side_by_side(runs: dict, at_once: int = 3, timeout: float = 540) -> dict:
+    """{key: finished ExperimentRun} of {key: (args, run_dir, devices, module)}, at most `at_once` at a time. For
+    runs on one device that compile distinct programs and step a host simulator in-process (about one core each):
+    together they keep both cores busy (the eight tiny air-combat runs: 106 s side by side, ~130 s one after
+    another). Runs of the same programs go one after another instead, so that the later ones find them in the
+    session's cache; and a 2-device maze run already keeps both cores busy (three side by side gained nothing)."""
+    waiting, running, finished = list(runs.items()), {}, {}
+    try:
+        while waiting or running:
+            while waiting and len(running) < at_once:
+                key, (args, run_dir, devices, module) = waiting.pop(0)
+                running[key] = ExperimentRun(args, run_dir, devices, module)
+            key = next(iter(running))  # the oldest: runs of one kind take about as long
+            finished[key] = running.pop(key).finish(timeout)
+        return finished
+    finally:
+        for run in running.values():
+            run.stop()
+
+
 @pytest.fixture(scope="session")
-def maze_tart_run(tmp_path_factory) -> MazeRun:
+def maze_tart_run(tmp_path_factory) -> ExperimentRun:
     """The finished tiny TART run (2 seeds on 2 devices): run_dir, stdout, stderr."""
-    return MazeRun(MAZE_TINY, tmp_path_factory.mktemp("maze-tart") / "reference").finish()
+    return ExperimentRun(MAZE_TINY, tmp_path_factory.mktemp("maze-tart") / "reference").finish()
 
 
 @pytest.fixture(scope="session")
@@ -72,7 +92,7 @@ def maze_offpolicy_runs(tmp_path_factory) -> dict[str, Path]:
     from tart_jax.baselines import OFF_POLICY_ALGORITHMS
 
     out_dir = tmp_path_factory.mktemp("maze-offpolicy")
-    runs = {algo: MazeRun([*MAZE_TINY[:2], "--seeds", "1", "--algo", algo], out_dir / algo, devices=1)
+    runs = {algo: ExperimentRun([*MAZE_TINY[:2], "--seeds", "1", "--algo", algo], out_dir / algo, devices=1)
             for algo in OFF_POLICY_ALGORITHMS}  # fmt: skip
     try:
         return {algo: run.finish(timeout=540).run_dir for algo, run in runs.items()}
