@@ -23,6 +23,7 @@ import os
 import re
 import shutil
 import tempfile
+from pathlib import Path
 
 import pytest
 
@@ -39,7 +40,15 @@ if _KEPT_CACHE != "off":  # "off": no persistent cache at all (to measure what i
     os.environ["JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES"] = "-1"
 
 import jax  # noqa: E402 (after the environment above: JAX reads it at import)
-from runs import aircombat_tiny_run, maze_offpolicy_runs, maze_tart_run, sweep_smoke  # noqa: E402, F401 (fixtures)
+import runs  # noqa: E402
+from runs import (  # noqa: E402, F401 (the session's fixtures)
+    aircombat_algo_runs,
+    aircombat_tiny_run,
+    maze_offpolicy_runs,
+    maze_one_device_run,
+    maze_tart_run,
+    sweep_smoke,
+)
 
 # the XLA account: per test id, {compiles, compile_s, cache_hits, saved_s} (compile_s includes a hit's cache read)
 _ACCOUNT: dict[str, collections.Counter] = collections.defaultdict(collections.Counter)
@@ -82,7 +91,8 @@ LEARNING_WORDS = re.compile(r"(?:^|_)(?:learn|learns|learning|solve|solves|probe
 
 
 # the session's end-to-end runs (helpers/runs.py): a test that needs one, directly or through another fixture, is e2e
-E2E_FIXTURES = {"maze_tart_run", "maze_offpolicy_runs", "aircombat_tiny_run", "sweep_smoke"}
+E2E_FIXTURES = {"maze_tart_run", "maze_one_device_run", "maze_offpolicy_runs", "aircombat_tiny_run",
+                "aircombat_algo_runs", "sweep_smoke"}  # fmt: skip
 
 
 def pytest_collection_modifyitems(config, items):
@@ -98,6 +108,21 @@ def pytest_collection_modifyitems(config, items):
         raise pytest.UsageError("markers that do not fit the tier (tests/conftest.py):\n  " + "\n  ".join(problems))
 
 
+_SESSION_RUNS: list[str] = []  # the directory of the runs started in the background, once made
+
+
+def pytest_collection_finish(session):
+    """Start the subprocess runs the selected tests need in the background (helpers/runs.py)."""
+    if session.config.option.collectonly or not session.items:
+        return
+    needed = set().union(*(getattr(item, "fixturenames", ()) for item in session.items))
+    if needed & set(runs.background_runs()):
+        _SESSION_RUNS.append(tempfile.mkdtemp(prefix="tart-jax-test-runs-"))
+        runs.start_background(needed, Path(_SESSION_RUNS[0]))
+
+
 def pytest_unconfigure(config):
-    if _SESSION_CACHE is not None:
-        shutil.rmtree(_SESSION_CACHE, ignore_errors=True)
+    runs.stop_background()
+    for directory in [_SESSION_CACHE, *_SESSION_RUNS]:
+        if directory is not None:
+            shutil.rmtree(directory, ignore_errors=True)

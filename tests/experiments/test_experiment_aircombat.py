@@ -11,8 +11,8 @@ import pytest
 
 pytest.importorskip("jsbsim")
 
+from runs import AIRCOMBAT_ALGOS  # noqa: E402
 from runs import AIRCOMBAT_TINY as TINY  # noqa: E402
-from runs import side_by_side  # noqa: E402
 
 from experiments import aircombat as experiment  # noqa: E402
 from experiments import seeds  # noqa: E402
@@ -116,28 +116,11 @@ def test_resume_continues_to_the_uninterrupted_curves(aircombat_tiny_run, capsys
     assert resumed["test"] == summary["test"]
 
 
-ALGOS = ("tart-no-nce", "tart-no-vq", "hppo", "paddpg", "pdqn", "mpdqn", "hyar")
-
-
-@pytest.fixture(scope="module")
-def tiny_runs(tmp_path_factory):
-    """{algo or "gru": finished run} of `python -m experiments.aircombat --preset tiny`: one seed of every algo other
-    than TART (16 steps, a replay each), and TART with the GRU torso (32 steps), the commands side by side."""
-    out_dir = tmp_path_factory.mktemp("aircombat-tiny")
-    tiny = ["--preset", "tiny", "--seeds", "1"]
-    runs = {algo: ([*tiny, "--algo", algo, "--total-steps", "16", "--replays-per-seed", "1"],
-                   out_dir / algo / f"aircombat-easy-{algo}") for algo in ALGOS}  # fmt: skip
-    runs["gru"] = ([*tiny, "--total-steps", "32", "--train.torso", "gru", "--replays-per-seed", "0"],
-                   out_dir / "gru" / "aircombat-easy-tart")  # fmt: skip
-    return side_by_side({key: (args, run_dir, 1, "experiments.aircombat")
-                         for key, (args, run_dir) in runs.items()})  # fmt: skip
-
-
 @pytest.mark.e2e
 @pytest.mark.timeout(900)
-@pytest.mark.parametrize("algo", ALGOS)
-def test_every_algo_trains_and_is_tested(algo, tiny_runs):
-    run_dir = tiny_runs[algo].run_dir
+@pytest.mark.parametrize("algo", AIRCOMBAT_ALGOS)
+def test_every_algo_trains_and_is_tested(algo, aircombat_algo_runs):
+    run_dir = aircombat_algo_runs[algo].run_dir
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["algo"] == algo and summary["chunks"] == 1
     assert 0.0 <= summary["test"]["success"]["mean"] <= 1.0
@@ -147,9 +130,9 @@ def test_every_algo_trains_and_is_tested(algo, tiny_runs):
 
 @pytest.mark.e2e
 @pytest.mark.timeout(900)
-def test_the_air_combat_paper_preset_uses_the_gru_and_tiny_runs_with_it(tiny_runs):
+def test_the_air_combat_paper_preset_uses_the_gru_and_tiny_runs_with_it(aircombat_algo_runs):
     assert experiment.resolve(preset_config("paper")).train.torso == "gru"
-    run_dir = tiny_runs["gru"].run_dir
+    run_dir = aircombat_algo_runs["gru"].run_dir
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["chunks"] == 2 and all(np.isfinite(stat["mean"]) for stat in summary["test"].values())
     assert json.loads((run_dir / "config.json").read_text())["train"]["torso"] == "gru"

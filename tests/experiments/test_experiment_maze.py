@@ -40,12 +40,6 @@ def start(tmp_path_factory):
     return lambda args, name: ExperimentRun(args, out_dir / name)
 
 
-@pytest.fixture(scope="module")
-def one_device(start):
-    """The same tiny run with both seeds on 1 device."""
-    return start([*TINY, "--num-devices", "1"], "one-device").finish()
-
-
 def load(run_dir: Path, name: str) -> dict[str, np.ndarray]:
     with np.load(run_dir / name) as arrays:
         return dict(arrays)
@@ -106,8 +100,8 @@ def test_resume_continues_to_the_uninterrupted_curves(start, maze_tart_run, monk
 
 @pytest.mark.e2e
 @pytest.mark.timeout(400)
-def test_one_and_two_devices_give_the_same_curves(maze_tart_run, one_device):
-    one = one_device
+def test_one_and_two_devices_give_the_same_curves(maze_tart_run, maze_one_device_run):
+    one = maze_one_device_run
     assert "2 seeds on 1 cpu device(s)" in one.stdout and "2 seeds on 2 cpu device(s)" in maze_tart_run.stdout
     expected, curves = load(maze_tart_run.run_dir, "curves.npz"), load(one.run_dir, "curves.npz")
     # counts and rates of the rollouts agree exactly; losses to float rounding (2 seeds vmapped on one device

@@ -3,11 +3,16 @@ reads it (its outputs, checkpoints, summary, replays, report), in whichever modu
 tests/conftest.py. A test that changes a run (resumes it, branches it) writes into a directory of its own.
 
 - `maze_tart_run`: `python -m experiments.maze --preset tiny --seeds 2` in a subprocess on 2 forced CPU devices;
+- `maze_one_device_run`: the same with both seeds on 1 device;
 - `maze_offpolicy_runs`: the same command for each off-policy `--algo` (one seed, one device each, side by side);
+- `aircombat_algo_runs`: `python -m experiments.aircombat --preset tiny` for every `--algo` but TART and for TART's
+  GRU torso (one seed each, three at a time);
 - `aircombat_tiny_run`: `experiments.aircombat.main` at its tiny preset, in-process, recording the scenario of
   every pool it built;
 - `sweep_smoke`: the smoke sweep run locally three times (a failing cell, an interrupted one, the rerun, the
   rerun with everything finished).
+
+The subprocess runs start in the background when collection ends (below: why and how).
 """
 
 from __future__ import annotations
@@ -18,6 +23,8 @@ import json
 import os
 import subprocess
 import sys
+from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 
 import pytest
@@ -27,13 +34,17 @@ import experiments
 
 MAZE_TINY = ["--preset", "tiny", "--seeds", "2"]  # 2 chunks of 2 updates of 8 envs x 8 steps, val every chunk
 AIRCOMBAT_TINY = ["--preset", "tiny", "--seeds", "2"]  # 3 chunks of 1 update of 2 envs x 8 steps, val every chunk
+AIRCOMBAT_ALGOS = ("tart-no-nce", "tart-no-vq", "hppo", "paddpg", "pdqn", "mpdqn", "hyar")  # TART: the tiny run
 
 
 class ExperimentRun:
     """`python -m experiments.maze` (or another experiment `module`) started in a subprocess on `devices` forced CPU
     devices; `finish()` waits for it. The subprocess inherits the session's compilation cache (conftest.py)."""
 
-    def __init__(self, args: list[str], run_dir: Path, devices: int = 2, module: str = "experiments.maze"):
+    LIVE: set[ExperimentRun] = set()  # started and not yet finished or stopped (the session stops them at its end)
+
+    def __init__(self, args: list[str], run_dir: Path, devices: int = 2, module: str = "experiments.maze",
+                 niceness: int = 0):  # fmt: skip
         environment = os.environ | {
             "XLA_FLAGS": experiments.default_xla_flags({"TART_CPU_DEVICES": str(devices)}),
             "JAX_PLATFORMS": "cpu",
@@ -44,6 +55,10 @@ class ExperimentRun:
             [*command, "--name", run_dir.name], cwd=REPOSITORY, env=environment, stdout=subprocess.PIPE,
             stderr=subprocess.PIPE, text=True,
         )  # fmt: skip
+        ExperimentRun.LIVE.add(self)
+        if niceness:  # a background run yields to the tests in the foreground (its children inherit it)
+            with contextlib.suppress(OSError):
+                os.setpriority(os.PRIO_PROCESS, self.process.pid, niceness)
 
     def finish(self, timeout: float = 300) -> ExperimentRun:
         try:
@@ -58,9 +73,10 @@ class ExperimentRun:
         if self.process.poll() is None:
             self.process.kill()
             self.process.wait()
+        ExperimentRun.LIVE.discard(self)
 
 
-def side_by_side(runs: dict, at_once: int = 3, timeout: float = 540) -> dict:
+def side_by_side(runs: dict, at_once: int = 3, timeout: float = 540, niceness: int = 0) -> dict:
     """{key: finished ExperimentRun} of {key: (args, run_dir, devices, module)}, at most `at_once` at a time. For
     runs on one device that compile distinct programs and step a host simulator in-process (about one core each):
     together they keep both cores busy (the eight tiny air-combat runs: 106 s side by side, ~130 s one after
@@ -71,7 +87,7 @@ def side_by_side(runs: dict, at_once: int = 3, timeout: float = 540) -> dict:
         while waiting or running:
             while waiting and len(running) < at_once:
                 key, (args, run_dir, devices, module) = waiting.pop(0)
-                running[key] = ExperimentRun(args, run_dir, devices, module)
+                running[key] = ExperimentRun(args, run_dir, devices, module, niceness)
             key = next(iter(running))  # the oldest: runs of one kind take about as long
             finished[key] = running.pop(key).finish(timeout)
         return finished
@@ -80,25 +96,111 @@ def side_by_side(runs: dict, at_once: int = 3, timeout: float = 540) -> dict:
             run.stop()
 
 
+# --- the subprocess runs, started in the background when collection ends ----------------------------------------
+# A test that compiles keeps about one of the CI machine's two cores busy (the suite's pytest process averaged ~1
+# core over a CI run). The runs below are whole commands in subprocesses, so they need not wait for the test that
+# reads them: when collection ends, conftest.py starts those the selected tests need, one kind after another in one
+# thread, at a lower priority (the tests in the foreground keep their core), in the order the tests read them. A
+# fixture then waits for its run's result (a run still queued when its test comes is run at once instead). They are
+# the same commands as in the foreground, with the same numbers: only when they run changes.
+BACKGROUND_NICENESS = 10
+_STARTERS: dict[str, Callable[[Path, int], object]] = {}  # fixture name -> run(out_dir, niceness), in test order
+_STARTED: dict[str, Future] = {}
+_BACKGROUND: dict[str, object] = {}  # the thread pool and the session's directory of these runs
+
+
+def background_run(function: Callable[[Path, int], object]) -> Callable[[Path, int], object]:
+    """Register `function(out_dir, niceness) -> result` as the run of the fixture of the same name."""
+    _STARTERS[function.__name__.removeprefix("_")] = function
+    return function
+
+
+def background_runs() -> tuple[str, ...]:
+    """The names of the fixtures whose runs can start in the background, in test order."""
+    return tuple(_STARTERS)
+
+
+def start_background(fixture_names: set[str], root: Path) -> list[str]:
+    """Queue the runs of the `fixture_names` that have one, in test order; returns their names."""
+    if not _BACKGROUND:
+        _BACKGROUND.update(pool=ThreadPoolExecutor(1, thread_name_prefix="tart-test-runs"), root=root)
+    queued = [name for name in _STARTERS if name in fixture_names and name not in _STARTED]
+    for name in queued:
+        _STARTED[name] = _BACKGROUND["pool"].submit(_STARTERS[name], root / name, BACKGROUND_NICENESS)
+    return queued
+
+
+def stop_background() -> None:
+    """End of the session: drop the queued runs and kill the running ones (a failed or interrupted session)."""
+    if pool := _BACKGROUND.get("pool"):
+        pool.shutdown(wait=False, cancel_futures=True)
+    for run in list(ExperimentRun.LIVE):
+        run.stop()
+
+
+def run_result(name: str, tmp_path_factory) -> object:
+    """The result of fixture `name`'s run: the background's, or (not started, or still queued) run here and now."""
+    started = _STARTED.get(name)
+    if started is not None and (started.running() or started.done() or not started.cancel()):
+        return started.result()
+    return _STARTERS[name](tmp_path_factory.mktemp(name), 0)
+
+
+@background_run
+def _aircombat_algo_runs(out_dir: Path, niceness: int) -> dict:
+    """{algo or "gru": finished run} of `python -m experiments.aircombat --preset tiny`: one seed of every algo other
+    than TART (16 steps, a replay each), and TART with the GRU torso (32 steps), three at a time."""
+    tiny = ["--preset", "tiny", "--seeds", "1"]
+    runs = {algo: ([*tiny, "--algo", algo, "--total-steps", "16", "--replays-per-seed", "1"],
+                   out_dir / algo / f"aircombat-easy-{algo}") for algo in AIRCOMBAT_ALGOS}  # fmt: skip
+    runs["gru"] = ([*tiny, "--total-steps", "32", "--train.torso", "gru", "--replays-per-seed", "0"],
+                   out_dir / "gru" / "aircombat-easy-tart")  # fmt: skip
+    return side_by_side({key: (args, run_dir, 1, "experiments.aircombat") for key, (args, run_dir) in runs.items()},
+                        timeout=1200, niceness=niceness)  # fmt: skip
+
+
+@background_run
+def _maze_offpolicy_runs(out_dir: Path, niceness: int) -> dict[str, Path]:
+    from tart_jax.baselines import OFF_POLICY_ALGORITHMS
+
+    runs = {algo: ([*MAZE_TINY[:2], "--seeds", "1", "--algo", algo], out_dir / algo, 1, "experiments.maze")
+            for algo in OFF_POLICY_ALGORITHMS}  # fmt: skip
+    return {algo: run.run_dir for algo, run in side_by_side(runs, len(runs), 1200, niceness).items()}
+
+
+@background_run
+def _maze_tart_run(out_dir: Path, niceness: int) -> ExperimentRun:
+    return ExperimentRun(MAZE_TINY, out_dir / "reference", niceness=niceness).finish(1200)
+
+
+@background_run
+def _maze_one_device_run(out_dir: Path, niceness: int) -> ExperimentRun:
+    return ExperimentRun([*MAZE_TINY, "--num-devices", "1"], out_dir / "one-device", niceness=niceness).finish(1200)
+
+
 @pytest.fixture(scope="session")
-def maze_tart_run(tmp_path_factory) -> ExperimentRun:
-    """The finished tiny TART run (2 seeds on 2 devices): run_dir, stdout, stderr."""
-    return ExperimentRun(MAZE_TINY, tmp_path_factory.mktemp("maze-tart") / "reference").finish()
+def aircombat_algo_runs(tmp_path_factory) -> dict:
+    """{algo or "gru": finished run}: the tiny preset, one seed of every algo other than TART and TART's GRU."""
+    pytest.importorskip("jsbsim")
+    return run_result("aircombat_algo_runs", tmp_path_factory)
 
 
 @pytest.fixture(scope="session")
 def maze_offpolicy_runs(tmp_path_factory) -> dict[str, Path]:
     """{algo: run directory} of the tiny preset for every off-policy algorithm, the four runs side by side."""
-    from tart_jax.baselines import OFF_POLICY_ALGORITHMS
+    return run_result("maze_offpolicy_runs", tmp_path_factory)
 
-    out_dir = tmp_path_factory.mktemp("maze-offpolicy")
-    runs = {algo: ExperimentRun([*MAZE_TINY[:2], "--seeds", "1", "--algo", algo], out_dir / algo, devices=1)
-            for algo in OFF_POLICY_ALGORITHMS}  # fmt: skip
-    try:
-        return {algo: run.finish(timeout=540).run_dir for algo, run in runs.items()}
-    finally:
-        for run in runs.values():
-            run.stop()
+
+@pytest.fixture(scope="session")
+def maze_tart_run(tmp_path_factory) -> ExperimentRun:
+    """The finished tiny TART run (2 seeds on 2 devices): run_dir, stdout, stderr."""
+    return run_result("maze_tart_run", tmp_path_factory)
+
+
+@pytest.fixture(scope="session")
+def maze_one_device_run(tmp_path_factory) -> ExperimentRun:
+    """The same tiny TART run with both seeds on 1 device."""
+    return run_result("maze_one_device_run", tmp_path_factory)
 
 
 @pytest.fixture(scope="session")
