@@ -106,7 +106,7 @@ def side_by_side(runs: dict, at_once: int = 3, timeout: float = 540, niceness: i
 BACKGROUND_NICENESS = 10
 _STARTERS: dict[str, Callable[[Path, int], object]] = {}  # fixture name -> run(out_dir, niceness), in test order
 _STARTED: dict[str, Future] = {}
-_BACKGROUND: dict[str, object] = {}  # the thread pool and the session's directory of these runs
+_BACKGROUND: dict[str, ThreadPoolExecutor] = {}  # the one thread that runs them, once made
 
 
 def background_run(function: Callable[[Path, int], object]) -> Callable[[Path, int], object]:
@@ -123,7 +123,7 @@ def background_runs() -> tuple[str, ...]:
 def start_background(fixture_names: set[str], root: Path) -> list[str]:
     """Queue the runs of the `fixture_names` that have one, in test order; returns their names."""
     if not _BACKGROUND:
-        _BACKGROUND.update(pool=ThreadPoolExecutor(1, thread_name_prefix="tart-test-runs"), root=root)
+        _BACKGROUND["pool"] = ThreadPoolExecutor(1, thread_name_prefix="tart-test-runs")
     queued = [name for name in _STARTERS if name in fixture_names and name not in _STARTED]
     for name in queued:
         _STARTED[name] = _BACKGROUND["pool"].submit(_STARTERS[name], root / name, BACKGROUND_NICENESS)
