@@ -39,6 +39,7 @@ if _KEPT_CACHE != "off":  # "off": no persistent cache at all (to measure what i
     os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
     os.environ["JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES"] = "-1"
 
+import background_tests  # noqa: E402
 import jax  # noqa: E402 (after the environment above: JAX reads it at import)
 import runs  # noqa: E402
 from runs import (  # noqa: E402, F401 (the session's fixtures)
@@ -95,6 +96,10 @@ E2E_FIXTURES = {"maze_tart_run", "maze_one_device_run", "maze_offpolicy_runs", "
                 "aircombat_algo_runs", "sweep_smoke"}  # fmt: skip
 
 
+def pytest_configure(config):
+    config.pluginmanager.register(background_tests.Plugin(), "tart-background-tests")
+
+
 def pytest_collection_modifyitems(config, items):
     problems = [
         f"{item.nodeid}: named as a learning test, lacks the `learning` marker" for item in items
@@ -112,17 +117,22 @@ _SESSION_RUNS: list[str] = []  # the directory of the runs started in the backgr
 
 
 def pytest_collection_finish(session):
-    """Start the subprocess runs the selected tests need in the background (helpers/runs.py)."""
+    """Start the subprocess runs the selected tests need in the background (helpers/runs.py), then queue the tests
+    that run there (helpers/background_tests.py), in the order this session logs them."""
     if session.config.option.collectonly or not session.items:
         return
-    needed = set().union(*(getattr(item, "fixturenames", ()) for item in session.items))
-    if needed & set(runs.background_runs()):
+    marked = background_tests.marked()
+    foreground = [item for item in session.items if item not in marked]
+    needed = set().union(*(getattr(item, "fixturenames", ()) for item in foreground))
+    if needed & set(runs.background_runs()) or marked:
         _SESSION_RUNS.append(tempfile.mkdtemp(prefix="tart-jax-test-runs-"))
         runs.start_background(needed, Path(_SESSION_RUNS[0]))
+        background_tests.start(marked, Path(_SESSION_RUNS[0]))
 
 
 def pytest_unconfigure(config):
     runs.stop_background()
+    background_tests.stop()
     for directory in [_SESSION_CACHE, *_SESSION_RUNS]:
         if directory is not None:
             shutil.rmtree(directory, ignore_errors=True)

@@ -17,7 +17,8 @@ from tart_jax.baselines import hyar, offpolicy_config_for, replay
 from tart_jax.baselines import hyar_vae as rep
 from tart_jax.config import config_for
 
-pytestmark = pytest.mark.timeout(120)
+# the whole module beside the session: most of its tests read the learning test's 6-seed run
+pytestmark = [pytest.mark.timeout(120), pytest.mark.background]
 
 TOLERANCE = {"rtol": 1e-5, "atol": 1e-6}
 

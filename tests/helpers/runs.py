@@ -23,6 +23,7 @@ import json
 import os
 import subprocess
 import sys
+import threading
 from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
@@ -45,6 +46,8 @@ class ExperimentRun:
 
     def __init__(self, args: list[str], run_dir: Path, devices: int = 2, module: str = "experiments.maze",
                  niceness: int = 0):  # fmt: skip
+        if STOPPING.is_set():
+            raise RuntimeError("the test session is ending: no new run starts")
         environment = os.environ | {
             "XLA_FLAGS": experiments.default_xla_flags({"TART_CPU_DEVICES": str(devices)}),
             "JAX_PLATFORMS": "cpu",
@@ -107,6 +110,7 @@ BACKGROUND_NICENESS = 10
 _STARTERS: dict[str, Callable[[Path, int], object]] = {}  # fixture name -> run(out_dir, niceness), in test order
 _STARTED: dict[str, Future] = {}
 _BACKGROUND: dict[str, ThreadPoolExecutor] = {}  # the one thread that runs them, once made
+STOPPING = threading.Event()  # set at the session's end: a background run still going starts no more processes
 
 
 def background_run(function: Callable[[Path, int], object]) -> Callable[[Path, int], object]:
@@ -120,18 +124,24 @@ def background_runs() -> tuple[str, ...]:
     return tuple(_STARTERS)
 
 
-def start_background(fixture_names: set[str], root: Path) -> list[str]:
-    """Queue the runs of the `fixture_names` that have one, in test order; returns their names."""
+def submit(function: Callable, *args) -> Future:
+    """Queue `function(*args)` on the one background thread (made on first use): runs go one after another."""
     if not _BACKGROUND:
         _BACKGROUND["pool"] = ThreadPoolExecutor(1, thread_name_prefix="tart-test-runs")
+    return _BACKGROUND["pool"].submit(function, *args)
+
+
+def start_background(fixture_names: set[str], root: Path) -> list[str]:
+    """Queue the runs of the `fixture_names` that have one, in test order; returns their names."""
     queued = [name for name in _STARTERS if name in fixture_names and name not in _STARTED]
     for name in queued:
-        _STARTED[name] = _BACKGROUND["pool"].submit(_STARTERS[name], root / name, BACKGROUND_NICENESS)
+        _STARTED[name] = submit(_STARTERS[name], root / name, BACKGROUND_NICENESS)
     return queued
 
 
 def stop_background() -> None:
     """End of the session: drop the queued runs and kill the running ones (a failed or interrupted session)."""
+    STOPPING.set()
     if pool := _BACKGROUND.get("pool"):
         pool.shutdown(wait=False, cancel_futures=True)
     for run in list(ExperimentRun.LIVE):
