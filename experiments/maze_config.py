@@ -24,7 +24,7 @@ class ExperimentConfig:
     """One maze experiment: several seeds of one algorithm on one difficulty."""
 
     seeds: int = 5  # independent training runs; seed i uses PRNGKey(seed + i)
-    # maze difficulty (paper Sec. IV-A; "-lenient": the first, uncalibrated Medium and Hard, README "Calibration")
+    # maze difficulty (paper Sec. IV-A; "-lenient": the first, uncalibrated Medium and Hard, docs/maze.md "Calibration")
     difficulty: Literal["easy", "medium", "hard", "medium-lenient", "hard-lenient"] = "easy"
     algo: Algo = "tart"  # algorithm of Table I (sets train switches; the last four are off-policy baselines)
     total_steps: int | None = None  # env steps per seed (None: the preset's), rounded up to whole chunks
@@ -36,7 +36,7 @@ class ExperimentConfig:
     eval_episodes: int = 128  # episodes per seed of every validation and of the final test evaluation
     # the PPO family's evaluation policy: the trained stochastic one, or argmax a_d and the mean a_c. Sampling by
     # default, measured: on Hard a greedy policy that once heads into a wall sees the same observation again and
-    # repeats the move to the horizon (README "Why the learners fell below the follower on Hard"); the off-policy
+    # repeats the move to the horizon (docs/results/maze-medium-hard.md); the off-policy
     # baselines always play their own greedy policy
     eval_policy: Literal["sample", "greedy"] = "sample"
     num_devices: int | None = None  # devices the seeds are spread over (None: min(local devices, seeds))
@@ -51,7 +51,7 @@ class ExperimentConfig:
 
 # Preset -> ExperimentConfig fields and TrainConfig overrides (the rest: the dataclasses' defaults).
 PRESETS: dict[str, dict] = {
-    # 5 Easy seeds in a few minutes on a 2-core laptop CPU (README); the seeds solve Easy's validation
+    # 5 Easy seeds in a few minutes on a 2-core laptop CPU (README quick start); the seeds solve Easy's validation
     # layouts after 3-4 chunks
     "default": {"total_steps": 10 * 20_480, "eval_every": 2, "eval_episodes": 128, "train": {}},
     # the paper's scale (Sec. IV-A: Learn-to-Follow's ResNet, ~5M parameters; 20M steps), for GPUs

@@ -21,7 +21,7 @@ The paper's Hard opponent is a learned pursuer "pre-trained and fixed during bot
   picks the best checkpoint against its own mix) of `--steps-per-generation` env steps, without a curriculum.
 - The frozen pilot plays its **sampled** policy with its own seeded generator (`learned_pilot`).
 
-**Strength** (`strength.json`, the manifest's "strength", the README's table): every generation and the scripted
+**Strength** (`strength.json`, the manifest's "strength", docs/experiments.md): every generation and the scripted
 pursuer in the opponent's seat of the real Hard scenario, against ownships that do nothing, fly each scripted
 pilot, or fly each generation, over the same `--test-episodes` test seeds (evaluation pool 1); win = the ownship
 is lost (shot down or crashed) and the opponent flies on, loss = the ownship wins, draw = the rest. Replays

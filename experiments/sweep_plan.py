@@ -62,7 +62,7 @@ DOMAINS = {
     "maze": Domain(maze_config, "difficulty", "experiments.maze"),
     "aircombat": Domain(aircombat_config, "scenario", "experiments.aircombat"),
 }
-# rough env-steps/s of one cell on the 2-core development machine, all its seeds together (README: the maze's
+# rough env-steps/s of one cell on the 2-core development machine, all its seeds together (docs/experiments.md: maze's
 # default preset ran 6,400 on Easy; the air combat 1,810 over 3 seeds), scaled for the off-policy baselines by
 # their measured env-steps/s against H-PPO's (benchmarks/README.md, figure 5): for --dry-run's estimate only
 RATES = {"maze": 4000.0, "aircombat": 1800.0}

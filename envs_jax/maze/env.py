@@ -3,7 +3,7 @@
 Action (a_d, a_c): a_d int32 in {0 NoOp, 1 Penetration, 2 Boost}; a_c float32[2] heading in [-1, 1]^2
 (clipped), discretized to the nearest cardinal direction (`dynamics.heading_to_direction`). One grid
 move per step; Boost makes two sub-moves; Penetration lets sub-moves enter wall cells. Rules that the
-paper leaves open are written where they are implemented and collected in the README.
+paper leaves open are written where they are implemented and collected in docs/maze.md.
 """
 
 from __future__ import annotations

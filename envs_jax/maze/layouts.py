@@ -75,7 +75,7 @@ def parse_ascii(rows: str | list[str] | tuple[str, ...]) -> AsciiMap:
 
 
 def to_ascii(walls: np.ndarray) -> list[str]:
-    """Inverse of `parse_ascii` for wall arrays (used by the README and tests)."""
+    """Inverse of `parse_ascii` for wall arrays (used by docs/maze.md and the tests)."""
     return ["".join("#" if w else "." for w in row) for row in np.asarray(walls)]
 
 
@@ -272,7 +272,7 @@ def generate_long_maze(size: int, rng: np.random.Generator) -> np.ndarray:
 #   "bands": a band uniformly, then a pair of it as above. Band "near": min distance <= shortest path <= T;
 #            band "far": shortest path > T while the option oracle reaches the goal within T. A policy that never
 #            uses an option (the waypoint follower) solves the near half and none of the far half on a static
-#            layout; the oracle solves all of them (README "Calibration").
+#            layout; the oracle solves all of them (docs/maze.md "Calibration").
 SAMPLINGS = ("distance", "bands")
 
 
@@ -295,7 +295,7 @@ class DifficultySpec:
 DIFFICULTIES = {
     # Easy: 10x10 simple mazes with a trivial shortest path.
     "easy": DifficultySpec(size=10, num_background_agents=0, min_start_goal_distance=6, kind="open", min_free_cells=75),
-    # Medium: 20x20 mazes with complex layouts, calibrated (README "Calibration"): loop-free corridor mazes and
+    # Medium: 20x20 mazes with complex layouts, calibrated (docs/maze.md "Calibration"): loop-free corridor mazes and
     # the "bands" sampler, so half of the episodes need options to finish within T.
     "medium": DifficultySpec(
         size=20, num_background_agents=0, min_start_goal_distance=12, kind="long-maze", min_free_cells=190,

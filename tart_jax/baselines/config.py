@@ -30,7 +30,7 @@ class OffPolicyConfig:
     learning_starts: int = 1024  # env steps per seed before the first learning step (P-DQN: 500, HyAR: 128)
     gradient_steps: int = 64  # learning steps per loop update: one per 32 env steps at 64 envs x 32 steps (our
     # choice for the maze budget; the references take one per env step of a single env, which at 200k env steps
-    # per seed on a 2-core CPU would take hours; P-DQN solved Easy at seed 0 with 64: README)
+    # per seed on a 2-core CPU would take hours; P-DQN solved Easy at seed 0 with 64: docs/baselines.md)
     exploration_fraction: float = 0.05  # exploration anneals over this share of the env steps (module docstring)
     # --- networks (the torso is TrainConfig's; these are the heads behind it)
     hidden: int = 256  # width of actor / critic / VAE layers (HyAR: 256; P-DQN: 128-256)
@@ -98,7 +98,7 @@ _ALGORITHM_VALUES = {
     # PADDPG (Hausknecht & Stone 2016; cycraig Platform defaults): batch 32, lr 1e-3 / 1e-4, tau 0.01 / 0.01
     "paddpg": {"replay_batch": 32, "critic_lr": 1e-3, "actor_lr": 1e-4, "tau_critic": 0.01, "tau_actor": 0.01},
     # HyAR (Li et al. 2022; TJU-DRL-LAB): TD3 256-256, lr 3e-4, tau 0.005, noise 0.1 clipped 0.5, delay 2.
-    # Tuned on Easy, seed 0 (README): the exploration noise anneals over 25 % of the budget after a 320-step VAE
+    # Tuned on Easy, seed 0 (docs/baselines.md): noise anneals over 25 % of the budget after a 320-step VAE
     # warm-up (5 loop updates); with 5 % after 2000 steps the latent critic never learned which heading pays
     # (its argmax agreed with the waypoint in 35 % of states) and success fell to 0.13
     "hyar": {

@@ -294,7 +294,7 @@ def test_the_blockage_picture_draws_the_first_resolved_episode_or_nothing(tmp_pa
 @pytest.mark.timeout(300)
 def test_the_evaluation_policy_samples_by_default_and_greedy_repeats_itself():
     """`--eval-policy` (default sample) reaches the evaluation: the greedy TART policy plays the same episodes
-    under any key on a fixed start and goal (why it can stay stuck: README), the sampled one does not; the
+    under any key on a fixed start and goal (why: docs/results/maze-medium-hard.md), the sampled one does not; the
     off-policy baselines play greedy whatever the flag."""
     assert experiment.parse_args([]).eval_policy == "sample"
     assert experiment.parse_args(["--eval-policy", "greedy"]).eval_policy == "greedy"

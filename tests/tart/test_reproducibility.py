@@ -9,8 +9,8 @@ The numbers depend on the installed jax / jaxlib / numpy / flax / optax, so the 
 was made with (`versions`) and they must be the ones `constraints.txt` pins (the versions CI installs): a new jax
 release cannot fail CI unannounced, and a refresh cannot hide a change of ours behind a version bump.
 
-Refresh it deliberately, after a change that is meant to alter the numbers (or with a new constraints.txt, README
-"Pinned versions"), in a venv installed with `-c constraints.txt`, and commit it with that change:
+Refresh it deliberately, after a change that is meant to alter the numbers (or with a new constraints.txt,
+docs/development.md "Pinned versions"), in a venv installed with `-c constraints.txt`, and commit it with that change:
 
     python tests/tart/test_reproducibility.py --refresh
 """
