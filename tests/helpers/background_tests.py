@@ -89,14 +89,21 @@ def start(marked: list, root: Path) -> None:
     """Start one child per module of the `marked` items, CHILDREN at a time, in the items' order."""
     if not _POOL:
         _POOL.append(ThreadPoolExecutor(CHILDREN, thread_name_prefix="tart-test-children"))
-    modules: dict[str, list] = {}
+    modules: dict[Path, list] = {}
     for item in marked:
-        modules.setdefault(item.nodeid.split("::")[0], []).append(item)
+        modules.setdefault(item.path, []).append(item)
     for index, (module, items) in enumerate(modules.items()):
         timeout = CHILD_TIMEOUT_FACTOR * sum(_timeout(item) for item in items) + 300
-        nodeids = [item.nodeid for item in items]
-        reports = root / f"{index:02d}-{Path(module).stem}.jsonl"
-        _QUEUED.update(dict.fromkeys(nodeids, _POOL[0].submit(_run_child, nodeids, reports, NICENESS, timeout)))
+        # the child's arguments: the same ini file, root and plugins; each test by its file's absolute path
+        config = items[0].config
+        options = ["-c", str(config.inipath), "--rootdir", str(config.rootpath)] if config.inipath else []
+        arguments = config.invocation_params.args
+        plugins = [arguments[i + 1] for i in range(len(arguments) - 1) if arguments[i] == "-p"]
+        options += [part for plugin in plugins if plugin != "no:cacheprovider" for part in ("-p", plugin)]
+        tests = [str(module) + item.nodeid[item.nodeid.index("::") :] for item in items]
+        reports = root / f"{index:02d}-{module.stem}.jsonl"
+        child = _POOL[0].submit(_run_child, options + tests, reports, NICENESS, timeout)
+        _QUEUED.update(dict.fromkeys((item.nodeid for item in items), child))
 
 
 def _timeout(item) -> float:
@@ -104,10 +111,10 @@ def _timeout(item) -> float:
     return float(marker.args[0]) if marker and marker.args else float(item.config.getini("timeout") or 600)
 
 
-def _run_child(nodeids: list[str], reports: Path, niceness: int, timeout: float) -> dict:
-    """Run `nodeids` in a child pytest; {node id: [report dicts]}, and under "" the child's exit and output tail."""
+def _run_child(arguments: list[str], reports: Path, niceness: int, timeout: float) -> dict:
+    """Run pytest on `arguments` in a child; {node id: [report dicts]}, and under "" its exit and output tail."""
     command = [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-o", "addopts=--strict-markers",
-               *nodeids]  # fmt: skip
+               *arguments]  # fmt: skip
     environment = os.environ | {REPORTS: str(reports)}
     if _STOPPING.is_set():
         raise RuntimeError("the test session is ending: no background pytest starts")
