@@ -18,7 +18,7 @@ from tart_jax.baselines import hyar_vae as rep
 from tart_jax.config import config_for
 
 # the whole module beside the session: most of its tests read the learning test's 6-seed run
-pytestmark = [pytest.mark.timeout(120), pytest.mark.background]
+pytestmark = [pytest.mark.timeout(120), pytest.mark.background(seconds=118)]
 
 TOLERANCE = {"rtol": 1e-5, "atol": 1e-6}
 

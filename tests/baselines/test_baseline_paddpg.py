@@ -247,7 +247,7 @@ LEARNING = {"gradient_steps": 16, "exploration_fraction": 0.3}
 # option (greedy return ~1/3 at 8k-32k steps; PPO's GAE returns carry the reward back instead).
 
 
-@pytest.mark.background
+@pytest.mark.background(seconds=56)
 @pytest.mark.learning
 @pytest.mark.timeout(600)
 def test_solves_the_hybrid_bandit():
@@ -260,7 +260,7 @@ def test_solves_the_hybrid_bandit():
     assert count >= LEARNING_PASSES, message
 
 
-@pytest.mark.background
+@pytest.mark.background(seconds=56)
 @pytest.mark.learning
 @pytest.mark.timeout(600)
 def test_solves_the_two_step_probe_whose_a_c_depends_on_the_earlier_a_d():

@@ -278,7 +278,7 @@ def test_update_routing_targets_and_determinism():
 # ----------------------------------------------------------------------------------------------- learning
 
 
-@pytest.mark.background
+@pytest.mark.background(seconds=83)
 @pytest.mark.learning
 @pytest.mark.timeout(600)
 @pytest.mark.parametrize("algo, total_steps", [("pdqn", 16_000), ("mpdqn", 8000)])

@@ -208,7 +208,7 @@ LEARNING_EPISODES = 64
 
 
 @pytest.mark.e2e
-@pytest.mark.background
+@pytest.mark.background(seconds=151)
 @pytest.mark.learning
 @pytest.mark.timeout(900)
 def test_tart_learns_to_win_faster_than_the_untrained_policy_on_a_short_easy(tmp_path):

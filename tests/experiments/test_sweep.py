@@ -35,7 +35,7 @@ def write_grid(tmp_path: Path, text: str = GRID, name: str = "grid.toml") -> Pat
 
 
 @pytest.mark.e2e
-@pytest.mark.background
+@pytest.mark.background(seconds=222)
 @pytest.mark.timeout(1200)
 def test_a_tiny_sweep_records_a_failure_resumes_an_interrupted_cell_skips_finished_ones_and_reports(sweep_smoke):
     directory = sweep_smoke["directory"]
@@ -62,7 +62,7 @@ def test_a_tiny_sweep_records_a_failure_resumes_an_interrupted_cell_skips_finish
 
 
 @pytest.mark.e2e
-@pytest.mark.background
+@pytest.mark.background(seconds=222)
 @pytest.mark.timeout(1200)
 def test_the_same_sweep_as_ray_tasks_gives_the_same_numbers(sweep_smoke, tmp_path):
     ray = pytest.importorskip("ray")

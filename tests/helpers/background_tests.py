@@ -85,14 +85,22 @@ def split(config, items: list) -> list:
     return marked
 
 
+def expected_seconds(item) -> float:
+    """The `seconds` of the item's `background` marker: about how long its module's background tests take alone
+    (measured on the 2-core machine; 0 where not given)."""
+    return float(item.get_closest_marker(MARKER).kwargs.get("seconds", 0))
+
+
 def start(marked: list, root: Path) -> None:
-    """Start one child per module of the `marked` items, CHILDREN at a time, in the items' order."""
+    """Start one child per module of the `marked` items, CHILDREN at a time, the longest modules first (so that
+    the last to finish are short and the session does not wait on one long child with a core idle)."""
     if not _POOL:
         _POOL.append(ThreadPoolExecutor(CHILDREN, thread_name_prefix="tart-test-children"))
     modules: dict[Path, list] = {}
     for item in marked:
         modules.setdefault(item.path, []).append(item)
-    for index, (module, items) in enumerate(modules.items()):
+    longest_first = sorted(modules.items(), key=lambda kv: -max(map(expected_seconds, kv[1])))
+    for index, (module, items) in enumerate(longest_first):
         timeout = CHILD_TIMEOUT_FACTOR * sum(_timeout(item) for item in items) + 300
         # the child's arguments: the same ini file, root and plugins; each test by its file's absolute path
         config = items[0].config

@@ -16,7 +16,7 @@ from tart_jax.baselines import make_algorithm, offpolicy, offpolicy_config_for
 from tart_jax.config import config_for
 from tart_jax.host_driver import make_host_train, make_offpolicy_host_train
 
-pytestmark = [pytest.mark.timeout(600), pytest.mark.background]  # the module beside the session
+pytestmark = [pytest.mark.timeout(600), pytest.mark.background(seconds=149)]
 SMALL = dict(num_envs=16, rollout_steps=8, updates_per_chunk=4, num_epochs=2, num_minibatches=2, warmup_updates=1)
 
 

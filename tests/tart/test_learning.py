@@ -13,7 +13,7 @@ from tart_jax import evaluate, ppo
 from tart_jax.config import config_for
 
 
-@pytest.mark.background
+@pytest.mark.background(seconds=125)
 @pytest.mark.learning
 @pytest.mark.timeout(900)
 def test_tart_learns_easy_and_generalizes_to_validation_layouts():

@@ -13,7 +13,7 @@ from envs_jax import probes
 from tart_jax import ppo
 from tart_jax.config import TrainConfig, config_for
 
-pytestmark = [pytest.mark.timeout(300), pytest.mark.background]  # the module beside the session
+pytestmark = [pytest.mark.timeout(300), pytest.mark.background(seconds=123)]
 
 
 @pytest.mark.parametrize(

@@ -13,7 +13,7 @@ from envs_jax import probes
 from tart_jax import ppo, tart
 from tart_jax.config import config_for
 
-pytestmark = [pytest.mark.timeout(300), pytest.mark.background]  # the module beside the session
+pytestmark = [pytest.mark.timeout(300), pytest.mark.background(seconds=92)]
 
 # 2-step episodes: the GRU restarts every other step, inside chunks and at chunk starts alike
 GRU = dict(num_envs=8, rollout_steps=12, updates_per_chunk=2, num_epochs=1, num_minibatches=2, warmup_updates=1,

@@ -15,7 +15,7 @@ from tart_jax import evaluate as evaluation
 from tart_jax import ppo, segments, tart
 from tart_jax.config import config_for
 
-pytestmark = [pytest.mark.timeout(300), pytest.mark.background]  # the module beside the session
+pytestmark = [pytest.mark.timeout(300), pytest.mark.background(seconds=322)]
 
 SMALL = dict(num_envs=16, rollout_steps=8, updates_per_chunk=2, num_epochs=1, num_minibatches=2, warmup_updates=1)
 
