@@ -82,6 +82,8 @@ def split(config, items: list) -> list:
             or len(marked) == len(items)):  # fmt: skip
         return []
     items[:] = [item for item in items if item not in marked] + marked
+    for item in marked:  # here the test only waits for its child, which keeps the test's own timeout
+        item.add_marker(pytest.mark.timeout(0), append=False)
     return marked
 
 

@@ -12,14 +12,15 @@ import pytest
 from paths import REPOSITORY
 
 TESTS = """
-import os, pytest
+import os, time, pytest
 
 def test_foreground():
     pass
 
 @pytest.mark.background
+@pytest.mark.timeout(1)
 def test_background_passes():
-    pass
+    time.sleep(2)  # the child's timeout is 3 x 1 s; this session waits past its 1 s without failing it
 
 @pytest.mark.background
 def test_background_fails():
