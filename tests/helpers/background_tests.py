@@ -82,8 +82,6 @@ def split(config, items: list) -> list:
             or len(marked) == len(items)):  # fmt: skip
         return []
     items[:] = [item for item in items if item not in marked] + marked
-    for item in marked:  # here the test only waits for its child, which keeps the test's own timeout
-        item.add_marker(pytest.mark.timeout(0), append=False)
     return marked
 
 
@@ -114,6 +112,8 @@ def start(marked: list, root: Path) -> None:
         reports = root / f"{index:02d}-{module.stem}.jsonl"
         child = _POOL[0].submit(_run_child, options + tests, reports, NICENESS, timeout)
         _QUEUED.update(dict.fromkeys((item.nodeid for item in items), child))
+        for item in items:  # here a test only waits for its child, which keeps the test's timeout (scaled)
+            item.add_marker(pytest.mark.timeout(0), append=False)
 
 
 def _timeout(item) -> float:

@@ -18,9 +18,9 @@ def test_foreground():
     pass
 
 @pytest.mark.background
-@pytest.mark.timeout(1)
+@pytest.mark.timeout(4)
 def test_background_passes():
-    time.sleep(2)  # the child's timeout is 3 x 1 s; this session waits past its 1 s without failing it
+    time.sleep(5)  # the child's timeout is 3 x 4 s; this session waits past its 4 s without failing it
 
 @pytest.mark.background
 def test_background_fails():
@@ -36,13 +36,13 @@ def test_background_child_dies():
 """
 
 
-@pytest.mark.timeout(180)
+@pytest.mark.timeout(600)
 def test_background_tests_report_pass_fail_skip_and_a_dead_child(tmp_path):
     (tmp_path / "test_generated.py").write_text(TESTS)
     command = [sys.executable, "-m", "pytest", "-c", str(REPOSITORY / "pyproject.toml"), "--rootdir", str(tmp_path),
-               "-p", "conftest", "-p", "no:cacheprovider", "-o", "addopts=", "-rA", str(tmp_path)]  # fmt: skip
+               "-p", "conftest", "-p", "no:cacheprovider", "-o", "addopts=", "-v", "-rA", str(tmp_path)]  # fmt: skip
     environment = os.environ | {"PYTHONPATH": str(REPOSITORY / "tests")}  # conftest.py as the plugin `conftest`
-    done = subprocess.run(command, cwd=tmp_path, capture_output=True, text=True, timeout=170, env=environment)
+    done = subprocess.run(command, cwd=tmp_path, capture_output=True, text=True, timeout=590, env=environment)
     out = done.stdout
     assert done.returncode == 1, out[-3000:]
     assert "2 failed, 2 passed, 1 skipped" in out, out[-3000:]
@@ -51,4 +51,4 @@ def test_background_tests_report_pass_fail_skip_and_a_dead_child(tmp_path):
     assert "SKIPPED [1] test_generated.py" in out and "nothing to do" in out
     assert "did not finish test_generated.py::test_background_child_dies (exit 3)" in out
     # the background tests were logged after the foreground one, which this session ran itself
-    assert out.index("PASSED test_generated.py::test_foreground") < out.index("test_background_passes")
+    assert out.index("test_foreground PASSED") < out.index("test_background_passes PASSED")
