@@ -118,7 +118,7 @@ _SESSION_RUNS: list[str] = []  # the directory of the runs started in the backgr
 
 def pytest_collection_finish(session):
     """Start the subprocess runs the selected tests need in the background (helpers/runs.py), then queue the tests
-    that run there (helpers/background_tests.py), in the order this session logs them."""
+    that run beside it (helpers/background_tests.py), longest first."""
     if session.config.option.collectonly or not session.items:
         return
     marked = background_tests.marked()
