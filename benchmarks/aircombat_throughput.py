@@ -28,7 +28,7 @@ sys.path.insert(0, str(ROOT.parent))
 
 from sims.aircombat.aircraft import Aircraft, InitialState  # noqa: E402
 from sims.aircombat.env import AirCombatEnv  # noqa: E402
-from sims.aircombat.pool import make_pool  # noqa: E402
+from sims.aircombat.pools import make_pool  # noqa: E402
 
 
 def parse_args():

@@ -57,7 +57,8 @@ import numpy as np  # noqa: E402
 from maze_throughput import machine_info, write_json  # noqa: E402
 
 from sims.aircombat.host_env import PoolHostEnv, make_host_env  # noqa: E402
-from sims.aircombat.pool import default_num_workers, make_pool  # noqa: E402
+from sims.aircombat.pool import default_num_workers  # noqa: E402
+from sims.aircombat.pools import make_pool  # noqa: E402
 from tart_jax import ppo  # noqa: E402
 from tart_jax.config import ALGORITHMS, TrainConfig, config_for  # noqa: E402
 from tart_jax.host_driver import INFO_ARRAYS, SeedBatch, make_host_train  # noqa: E402

@@ -330,7 +330,7 @@ class MazeEnv(Environment):
 
     def _nearest_free_cell(self, pos, background, layout, params) -> jax.Array:
         """The free cell nearest to pos that no background agent holds (Manhattan steps, ties to the
-        lowest row, then column: `tables.relocation_table`; `dynamics.nearest_free_cell` is the rule)."""
+        lowest row, then column: `layouts.relocation_table`; `dynamics.nearest_free_cell` is the rule)."""
         cells = params.relocation_cells[layout, dynamics.pos_to_cell(pos, self.width)].astype(jnp.int32)
         held = jnp.any(cells[:, None] == dynamics.pos_to_cell(background, self.width)[None, :], axis=1)
         return dynamics.cell_to_pos(cells[jnp.argmin(held)], self.width)

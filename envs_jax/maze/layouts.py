@@ -1,4 +1,4 @@
-"""Maze layouts: the deterministic generators, ASCII parsing with validation, and shortest-path tables.
+"""Maze layouts: the deterministic generators, ASCII parsing with validation, shortest-path and relocation tables.
 
 Everything here runs once on the host in numpy; the env only gathers from the arrays it produces.
 
@@ -152,6 +152,18 @@ def next_hop_table(walls: np.ndarray, dist: np.ndarray) -> np.ndarray:
         best = np.where(improve, neighbour[None, :], best)
         best_dist = np.where(improve, cand, best_dist)
     return best.astype(np.int16)
+
+
+def relocation_table(walls: np.ndarray, count: int) -> np.ndarray:
+    """int16[C, count]: for every cell, the `count` free cells nearest to it in grid steps (Manhattan),
+    ties to the lowest row, then column. The env takes the first one no background agent holds, so
+    `count` = N + 1 always leaves one."""
+    height, width = walls.shape
+    rows, cols = np.divmod(np.arange(height * width), width)
+    steps = np.abs(rows[:, None] - rows[None, :]) + np.abs(cols[:, None] - cols[None, :])
+    order_key = np.where(walls.ravel()[None, :], np.iinfo(np.int64).max, steps * height * width + np.arange(rows.size))
+    count = min(count, int((~walls).sum()))
+    return np.argsort(order_key, axis=1, kind="stable")[:, :count].astype(np.int16)
 
 
 def components(walls: np.ndarray) -> np.ndarray:

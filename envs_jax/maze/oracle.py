@@ -77,7 +77,7 @@ def move_rules(walls, relocation, pos, budget, timer, option, direction, option_
     """One env step of a lone agent, vectorized: the numpy twin of `MazeEnv.transition` without agents.
 
     Args:
-      walls: bool[H, W]; relocation: int[C] the nearest free cell of each cell (`tables.relocation_table`[:, 0]).
+      walls: bool[H, W]; relocation: int[C] the nearest free cell of each cell (`layouts.relocation_table`[:, 0]).
       pos int[..., 2], budget / timer int[..., 2] ([Penetration, Boost]), option / direction int[...].
       goal: int[..., 2], or None for the goal-free move (Boost never stops early).
     Returns:
@@ -115,12 +115,10 @@ def move_rules(walls, relocation, pos, budget, timer, option, direction, option_
 
 def build_graph(walls: np.ndarray, option_budget: int, option_duration: int) -> StateGraph:
     """The state graph of one bool[H, W] layout (every state, every action)."""
-    from envs_jax.maze.tables import relocation_table  # noqa: PLC0415  (tables imports this module)
-
     walls = np.asarray(walls, bool)
     height, width = walls.shape
     num_cells = height * width
-    relocation = relocation_table(walls, 1)[:, 0].astype(np.int64)
+    relocation = layouts.relocation_table(walls, 1)[:, 0].astype(np.int64)
     cell, budget, timer = _decode(num_cells, option_budget, option_duration)
     num_states = cell.size
     pos = np.stack(np.divmod(cell, width), -1)

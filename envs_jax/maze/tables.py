@@ -133,18 +133,6 @@ def path_window_bits(next_hop: np.ndarray, width: int, radius: int, path_length:
     return words
 
 
-def relocation_table(walls: np.ndarray, count: int) -> np.ndarray:
-    """int16[C, count]: for every cell, the `count` free cells nearest to it in grid steps (Manhattan),
-    ties to the lowest row, then column. The env takes the first one no background agent holds, so
-    `count` = N + 1 always leaves one."""
-    height, width = walls.shape
-    rows, cols = np.divmod(np.arange(height * width), width)
-    steps = np.abs(rows[:, None] - rows[None, :]) + np.abs(cols[:, None] - cols[None, :])
-    order_key = np.where(walls.ravel()[None, :], np.iinfo(np.int64).max, steps * height * width + np.arange(rows.size))
-    count = min(count, int((~walls).sum()))
-    return np.argsort(order_key, axis=1, kind="stable")[:, :count].astype(np.int16)
-
-
 def build_params(
     walls: np.ndarray,
     obs_radius: int,
@@ -268,7 +256,7 @@ def build_params(
         ).astype(np.int16)
     else:
         distance_padded = np.zeros((num_layouts, 1, 1, 1), np.int16)
-    relocation = np.stack([relocation_table(w, num_background_agents + 1) for w in walls])
+    relocation = np.stack([layouts.relocation_table(w, num_background_agents + 1) for w in walls])
     # Hard's planner reads the drawing from the cell after the agent's, so one step fewer keeps the
     # drawn length at path_length; with the Bellman-Ford planner the table is not read at all
     drawn_steps = path_length - (1 if num_background_agents else 0)

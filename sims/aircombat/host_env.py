@@ -31,7 +31,8 @@ from typing import Any
 import numpy as np
 
 from envs_jax.spec import MASK, VECTOR, EnvSpec, ObsField
-from sims.aircombat.pool import EnvPool, make_pool
+from sims.aircombat.pool import EnvPool
+from sims.aircombat.pools import make_pool
 
 FEATURES, ACTION_MASK = "features", "action_mask"
 EVALUATION_SEED = 2**31  # evaluation pools are seeded from here up; training seeds stay below

@@ -8,7 +8,6 @@ share actions and outputs through one shared-memory block; both auto-reset in th
 from __future__ import annotations
 
 import contextlib
-import functools
 import multiprocessing as mp
 import pickle
 import sys
@@ -362,28 +361,3 @@ def default_num_workers(num_envs: int) -> int:
 
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
     return 0 if cores < 2 else min(cores, num_envs)
-
-
-def make_pool(
-    scenario: Any, num_envs: int, num_workers: int | None = None, seed: int = 0, backend: str = "process", **kw: Any
-) -> EnvPool:
-    """An `EnvPool` of `AirCombatEnv(scenario=scenario)` ("easy" | "medium" | "hard" | a ScenarioConfig).
-
-    backend "process": worker processes on this machine (num_workers None picks `default_num_workers(num_envs)`);
-    "ray": Ray actors on the cluster this process joined (sims.aircombat.ray_pool; num_workers None: one per
-    cluster CPU, up to num_envs), same API, restarts and timeouts. kw go to the pool (timeout_s, start_timeout_s).
-    Shapes as in `EnvPool`.
-    """
-    # imported here so that importing the pool loads neither jsbsim nor the env
-    from sims.aircombat.env import AirCombatEnv
-
-    env_fn = functools.partial(AirCombatEnv, scenario=scenario)
-    if backend == "ray":
-        from sims.aircombat.ray_pool import RayEnvPool, default_num_actors
-
-        workers = default_num_actors(num_envs) if num_workers is None else num_workers
-        return RayEnvPool(env_fn, num_envs, workers, seed, **kw)
-    if backend != "process":
-        raise ValueError(f"backend must be 'process' or 'ray', got {backend!r}")
-    workers = default_num_workers(num_envs) if num_workers is None else num_workers
-    return EnvPool(env_fn, num_envs, workers, seed, **kw)

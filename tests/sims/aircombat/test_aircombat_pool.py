@@ -14,7 +14,8 @@ import numpy as np
 import pytest
 from pool_toy_env import DIE, FAIL, SLEEP, ToyEnv
 
-from sims.aircombat.pool import EnvPool, PoolTimeoutError, WorkerError, make_pool
+from sims.aircombat.pool import EnvPool, PoolTimeoutError, WorkerError
+from sims.aircombat.pools import make_pool
 
 NUM_ENVS, SEED, NUM_STEPS = 4, 7, 30
 

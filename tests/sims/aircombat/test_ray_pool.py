@@ -14,7 +14,8 @@ from paths import HELPERS
 from pool_toy_env import FAIL, SLEEP, ToyEnv
 from test_aircombat_pool import NUM_ENVS, SEED, assert_same_run, pool_rollout, single_rollout
 
-from sims.aircombat.pool import EnvPool, PoolTimeoutError, WorkerError, make_pool
+from sims.aircombat.pool import EnvPool, PoolTimeoutError, WorkerError
+from sims.aircombat.pools import make_pool
 
 ray = pytest.importorskip("ray")
 
