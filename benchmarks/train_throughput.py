@@ -10,7 +10,7 @@
    apply_updates) against three jitted single-term steps called one after another, on one minibatch of env
    columns cut from a real rollout (the trainer's way).
 3. The on-device loop (update_chunk) against a host loop that dispatches jit(env_step) rollout_steps times,
-   then jit(stack), jit(prepare_data), jit(optimize), jit(finish_update), at each of --loop-envs (TART).
+   then jit(stack), jit(advantages), jit(epochs), jit(finish_update), at each of --loop-envs (TART).
 4. Compile time (first call minus the median steady call) and peak memory: ru_maxrss growth over compile and
    run, the VmHWM growth of the steady calls alone, and the device's peak_bytes_in_use where it reports one.
 5. Every algorithm of Table I (TART, H-PPO, PADDPG, P-DQN, MP-DQN, HyAR) at --algorithm-envs envs, same env and
@@ -141,9 +141,9 @@ def device_peak_bytes() -> int | None:
 
 
 def make_host_loop(parts: ppo.TrainerParts, config: TrainConfig):
-    """The host-loop counterpart of update_chunk, a host rollout (one jitted call per env step), jit(prepare_data)."""
-    env_step, prepare_data, optimize, finish_update = map(
-        jax.jit, (parts.env_step, parts.prepare_data, parts.optimize, parts.finish_update)
+    """The host-loop counterpart of update_chunk, a host rollout (one jitted call per env step), jit(advantages)."""
+    env_step, advantages, epochs, finish_update = map(
+        jax.jit, (parts.env_step, parts.advantages, parts.epochs, parts.finish_update)
     )
     stack = jax.jit(lambda steps: jax.tree.map(lambda *x: jnp.stack(x), *steps))  # T x Transition -> (T, B, ...)
 
@@ -156,10 +156,10 @@ def make_host_loop(parts: ppo.TrainerParts, config: TrainConfig):
 
     def update(runner: ppo.RunnerState) -> tuple[ppo.RunnerState, None]:
         runner, trajectory = rollout(runner)
-        params, opt_state, _, key = optimize(runner, prepare_data(runner, trajectory))
-        return finish_update(runner, trajectory, params, opt_state, key), None
+        learner, carry, _ = epochs(runner.learner, runner.carry, advantages(runner.carry, trajectory))
+        return ppo.RunnerState(*finish_update(learner, carry, trajectory), runner.env_state), None
 
-    return repeat(update, config.updates_per_chunk), rollout, prepare_data
+    return repeat(update, config.updates_per_chunk), rollout, advantages
 
 
 def bench_child(algo: str, num_envs: int, figures: str, args: argparse.Namespace) -> dict:
@@ -188,7 +188,7 @@ def bench_child(algo: str, num_envs: int, figures: str, args: argparse.Namespace
         "device_peak_bytes": device_peak_bytes(),
     }
     if "host" in figures:
-        host_chunk, host_rollout, prepare_data = make_host_loop(parts, config)
+        host_chunk, host_rollout, advantages = make_host_loop(parts, config)
         first, seconds, runner = time_calls(host_chunk, runner, args.reps)
         result["host"] = rate_summary(first, seconds, env_steps, "env_steps")
         device_rollout = jax.jit(lambda r: jax.lax.scan(parts.env_step, r, None, length=config.rollout_steps))
@@ -197,7 +197,7 @@ def bench_child(algo: str, num_envs: int, figures: str, args: argparse.Namespace
             first, seconds, runner = time_calls(repeat(rollout, config.updates_per_chunk), runner, args.reps)
             result[name] = rate_summary(first, seconds, env_steps, "env_steps")
         if "fused" in figures:
-            result["fused_update"] = bench_fused(parts, config, runner, device_rollout, prepare_data, args)
+            result["fused_update"] = bench_fused(parts, config, runner, device_rollout, advantages, args)
     return result
 
 
@@ -238,14 +238,14 @@ def make_optimizer_step(loss_fn, optimizer: optax.GradientTransformation):
     return jax.jit(step)
 
 
-def bench_fused(parts: ppo.TrainerParts, config: TrainConfig, runner, rollout, prepare_data, args) -> dict:
+def bench_fused(parts: ppo.TrainerParts, config: TrainConfig, runner, rollout, advantages, args) -> dict:
     """Figure 2: one fused TART step against its three single-term steps, on one minibatch of a real rollout.
 
-    rollout: jitted runner -> (runner, Transition (T, B, ...)); prepare_data: jit(parts.prepare_data).
+    rollout: jitted runner -> (runner, Transition (T, B, ...)); advantages: jit(parts.advantages).
     """
     key, column_key = jax.random.split(jax.random.key(1))
     runner, trajectory = rollout(runner)
-    data = prepare_data(runner, trajectory)
+    data = advantages(runner.carry, trajectory)
     # the trainer's minibatch: envs_per_minibatch whole env columns, every array has the env axis at 1
     columns = jax.random.permutation(column_key, config.num_envs)[: config.envs_per_minibatch]
     batch = jax.tree.map(lambda x: x[:, columns], data)
@@ -265,7 +265,7 @@ def bench_fused(parts: ppo.TrainerParts, config: TrainConfig, runner, rollout, p
 
     result = {"config": dataclasses.asdict(config), "minibatch_rows": config.rollout_steps * config.envs_per_minibatch}
     for name, steps in (("fused", [fused]), ("separate", separate)):
-        first, seconds, _ = time_calls(run(steps), (runner.params, runner.opt_state), args.reps)
+        first, seconds, _ = time_calls(run(steps), (runner.params, runner.learner.opt_state), args.reps)
         result[name] = rate_summary(first, seconds, args.fused_steps, "updates")
         result[name]["ms_per_update"] = 1e3 / result[name]["updates_per_s"]
     result["speedup"] = result["fused"]["updates_per_s"] / result["separate"]["updates_per_s"]

@@ -19,6 +19,11 @@ import numpy as np
 
 from experiments import checkpointing
 from experiments.config_layers import ConfigError
+from tart_jax import trainer_state
+
+# 2: the maze PPO family's RunnerState is (learner, carry, env_state); checkpoints without the number hold its
+# leaves in the order of the flat RunnerState before it (trainer_state.FLAT_FIELDS) and restore through it
+STATE_LAYOUT = 2
 
 
 class NonFiniteError(RuntimeError):
@@ -96,6 +101,7 @@ class Progress:
             "best_params": checkpointing.flatten(self.best_params),
             "best_score": self.best_score,
             "best_chunk": self.best_chunk,
+            "state_layout": np.asarray(STATE_LAYOUT),
         }
         checkpointer.save(self.chunk, tree)
 
@@ -103,7 +109,11 @@ class Progress:
     def restore(cls, checkpointer: checkpointing.Checkpointer, state_template) -> tuple[Progress, object]:
         """(progress, runner states) of the latest checkpoint; state_template gives the pytree structure."""
         tree = checkpointer.restore()
-        state = checkpointing.unflatten(state_template, tree["state"], "checkpoint state")
+        if isinstance(state_template, trainer_state.RunnerState) and "state_layout" not in tree:
+            flat = checkpointing.unflatten(trainer_state.to_flat(state_template), tree["state"], "checkpoint state")
+            state = trainer_state.from_flat(flat)
+        else:
+            state = checkpointing.unflatten(state_template, tree["state"], "checkpoint state")
         best_params = checkpointing.unflatten(state_template.params, tree["best_params"], "checkpoint best_params")
         fields = ("curves", "evals", "eval_chunk", "best_score", "best_chunk")
         return cls(chunk=int(tree["chunk"]), best_params=best_params, **{name: tree[name] for name in fields}), state

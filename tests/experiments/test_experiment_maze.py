@@ -179,7 +179,7 @@ def test_nan_loss_stops_and_keeps_the_last_good_checkpoint(tmp_path, capsys):
 
         def update_chunk_with_nan(state):
             new_state, metrics = update_chunk(state)
-            update = state.update + 1 + jnp.arange(config.updates_per_chunk)
+            update = state.learner.update + 1 + jnp.arange(config.updates_per_chunk)
             return new_state, metrics | {"loss_total": jnp.where(update >= 5, jnp.nan, metrics["loss_total"])}
 
         return init, update_chunk_with_nan

@@ -70,10 +70,10 @@ def rollout_batch(config, env, env_params, seed=0, rollouts=2):
     parts = ppo.make_parts(config, env, env_params)
     runner = jax.jit(parts.init)(jax.random.PRNGKey(seed))
     collect = jax.jit(lambda r: jax.lax.scan(parts.env_step, r, None, length=config.rollout_steps))
-    finish = jax.jit(lambda r, t: parts.finish_update(r, t, r.params, r.opt_state, r.key))
+    finish = jax.jit(lambda r, t: ppo.RunnerState(*parts.finish_update(r.learner, r.carry, t), r.env_state))
     for _ in range(rollouts):
         before = runner
         runner, trajectory = collect(runner)
-        data = jax.jit(parts.prepare_data)(runner, trajectory)
+        data = jax.jit(parts.advantages)(runner.carry, trajectory)
         runner = finish(runner, trajectory)
     return parts, before, data
