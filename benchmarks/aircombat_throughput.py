@@ -143,20 +143,29 @@ def main():
         efficiency = figure["median"] / (single * usable)
         figure["scaling_efficiency"] = efficiency
         ratio = figure["median"] / results["batch_in_process"]["median"]
-        print(f"pool, {workers} worker(s) x {args.batch // workers} envs ({args.scenario}):     {fmt(figure)}   "
-              f"vs in-process {ratio:.2f}x, efficiency over {usable} core(s) {efficiency:.0%}")  # fmt: skip
+        print(
+            f"pool, {workers} worker(s) x {args.batch // workers} envs ({args.scenario}):     {fmt(figure)}   "
+            f"vs in-process {ratio:.2f}x, efficiency over {usable} core(s) {efficiency:.0%}"
+        )
     env_overhead = results["env_easy_noop"]["overhead_over_raw"]
-    print(f"target: env overhead <= 30% over raw JSBSim in-process (Easy, NoOp: no missiles): {env_overhead:+.0%} ->",
-          "PASS" if env_overhead <= 0.30 else "FAIL")  # fmt: skip
+    print(
+        f"target: env overhead <= 30% over raw JSBSim in-process (Easy, NoOp: no missiles): {env_overhead:+.0%} ->",
+        "PASS" if env_overhead <= 0.30 else "FAIL",
+    )
     if cores >= 2:
         efficiency = results["pool_2_workers"]["scaling_efficiency"] if "pool_2_workers" in results else float("nan")
         verdict = "PASS" if efficiency >= 0.8 else "FAIL"
-        print(f"target: pool scaling efficiency >= 80% per added core (2 workers, {cores} cores): {efficiency:.0%} ->",
-              verdict)  # fmt: skip
+        print(
+            f"target: pool scaling efficiency >= 80% per added core (2 workers, {cores} cores): {efficiency:.0%} ->",
+            verdict,
+        )
     best = max(("batch_in_process", *[f"pool_{w}_workers" for w in args.workers]), key=lambda k: results[k]["median"])
     print(f"fastest batched configuration here: {best}")
-    record = {"machine": {"cores": cores, "python": platform.python_version(), "processor": platform.processor()},
-              "settings": vars(args), "results": results}  # fmt: skip
+    record = {
+        "machine": {"cores": cores, "python": platform.python_version(), "processor": platform.processor()},
+        "settings": vars(args),
+        "results": results,
+    }
     out = pathlib.Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(out.name + ".tmp")

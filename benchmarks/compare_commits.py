@@ -21,7 +21,7 @@ import subprocess
 import sys
 import tempfile
 
-from maze_throughput import machine_info, write_json
+from common import machine_info, write_json
 
 ROOT = pathlib.Path(__file__).resolve().parent
 HEAD_TREE = ROOT.parent
@@ -42,8 +42,16 @@ def parse_args() -> argparse.Namespace:
 def run_child(tree: pathlib.Path, algo: str, num_envs: int, figures: str, args: argparse.Namespace) -> dict:
     """One train_throughput child from `tree`, importing `tree`'s packages; its JSON result."""
     flags = ["--rollout-steps=8", "--chunk-env-steps=128", "--fused-steps=3"] if args.quick else []
-    command = [sys.executable, str(tree / "benchmarks" / "train_throughput.py"), f"--reps={args.reps}", *flags,
-               "--child", algo, str(num_envs), figures]  # fmt: skip
+    command = [
+        sys.executable,
+        str(tree / "benchmarks" / "train_throughput.py"),
+        f"--reps={args.reps}",
+        *flags,
+        "--child",
+        algo,
+        str(num_envs),
+        figures,
+    ]
     env = dict(os.environ, PYTHONPATH=str(tree))
     done = subprocess.run(command, capture_output=True, text=True, cwd=tree, env=env)
     if done.returncode:
@@ -55,8 +63,9 @@ def imported_from(tree: pathlib.Path) -> str:
     """The file tart_jax is imported from with PYTHONPATH = tree (a check that each tree runs its own code)."""
     code = "import tart_jax.ppo as p; print(p.__file__)"
     env = dict(os.environ, PYTHONPATH=str(tree))
-    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=tree, env=env,
-                          check=True).stdout.strip()  # fmt: skip
+    return subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, cwd=tree, env=env, check=True
+    ).stdout.strip()
 
 
 def figures_of(result: dict) -> dict[str, float]:
@@ -73,16 +82,22 @@ def figures_of(result: dict) -> dict[str, float]:
 def main() -> None:
     args = parse_args()
     cases = (("tart", 16, "device+host+fused"), ("hppo", 16, "device")) if args.quick else CASES
-    ref = subprocess.run(["git", "rev-parse", args.ref], capture_output=True, text=True, check=True,
-                         cwd=HEAD_TREE).stdout.strip()  # fmt: skip
-    head = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True,
-                          cwd=HEAD_TREE).stdout.strip()  # fmt: skip
-    dirty = bool(subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True,
-                                text=True, cwd=HEAD_TREE).stdout.strip())  # fmt: skip
+    ref = subprocess.run(
+        ["git", "rev-parse", args.ref], capture_output=True, text=True, check=True, cwd=HEAD_TREE
+    ).stdout.strip()
+    head = subprocess.run(
+        ["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True, cwd=HEAD_TREE
+    ).stdout.strip()
+    dirty = bool(
+        subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True, text=True, cwd=HEAD_TREE
+        ).stdout.strip()
+    )
     with tempfile.TemporaryDirectory(prefix="ref-tree-") as scratch:
         ref_tree = pathlib.Path(scratch) / "ref"
-        subprocess.run(["git", "worktree", "add", "--detach", str(ref_tree), ref], check=True, cwd=HEAD_TREE,
-                       capture_output=True)  # fmt: skip
+        subprocess.run(
+            ["git", "worktree", "add", "--detach", str(ref_tree), ref], check=True, cwd=HEAD_TREE, capture_output=True
+        )
         try:
             trees = {"ref": ref_tree, "head": HEAD_TREE}
             sources = {name: imported_from(tree) for name, tree in trees.items()}
@@ -94,26 +109,42 @@ def main() -> None:
                     for algo, num_envs, figures in cases:
                         figures_now = figures_of(run_child(tree, algo, num_envs, figures, args))
                         runs[f"{algo}/{num_envs}"][name].append(figures_now)
-                        print(f"round {round_index + 1} {name:>4} {algo} {num_envs}: "
-                              + ", ".join(f"{k} {v:.4g}" for k, v in figures_now.items()), flush=True)  # fmt: skip
+                        print(
+                            f"round {round_index + 1} {name:>4} {algo} {num_envs}: "
+                            + ", ".join(f"{k} {v:.4g}" for k, v in figures_now.items()),
+                            flush=True,
+                        )
         finally:
-            subprocess.run(["git", "worktree", "remove", "--force", str(ref_tree)], cwd=HEAD_TREE,
-                           capture_output=True)  # fmt: skip
+            subprocess.run(["git", "worktree", "remove", "--force", str(ref_tree)], cwd=HEAD_TREE, capture_output=True)
     summary = {}
-    print(f"\nhead {head[:7]}{' (uncommitted changes)' if dirty else ''} against ref {ref[:7]}, median of "
-          f"{args.rounds} rounds (min-max)")  # fmt: skip
+    print(
+        f"\nhead {head[:7]}{' (uncommitted changes)' if dirty else ''} against ref {ref[:7]}, median of "
+        f"{args.rounds} rounds (min-max)"
+    )
     for case, by_tree in runs.items():
         summary[case] = {}
         for figure in by_tree["head"][0]:
             values = {name: [run[figure] for run in by_tree[name]] for name in ("ref", "head")}
             ratio = statistics.median(values["head"]) / statistics.median(values["ref"])
-            summary[case][figure] = {**{f"{name}_median": statistics.median(v) for name, v in values.items()},
-                                     "head_over_ref": ratio, "rounds": values}  # fmt: skip
+            summary[case][figure] = {
+                **{f"{name}_median": statistics.median(v) for name, v in values.items()},
+                "head_over_ref": ratio,
+                "rounds": values,
+            }
             cell = lambda v: f"{statistics.median(v):.4g} ({min(v):.4g}-{max(v):.4g})"  # noqa: E731
-            print(f"{case:>10} {figure:>24}: ref {cell(values['ref'])}, head {cell(values['head'])}, "
-                  f"head / ref {ratio:.3f}")  # fmt: skip
-    result = {"machine": machine_info(), "ref": ref, "head": head, "head_dirty": dirty, "sources": sources,
-              "args": vars(args), "summary": summary}  # fmt: skip
+            print(
+                f"{case:>10} {figure:>24}: ref {cell(values['ref'])}, head {cell(values['head'])}, "
+                f"head / ref {ratio:.3f}"
+            )
+    result = {
+        "machine": machine_info(),
+        "ref": ref,
+        "head": head,
+        "head_dirty": dirty,
+        "sources": sources,
+        "args": vars(args),
+        "summary": summary,
+    }
     write_json(pathlib.Path(args.out), result)
     print(f"wrote {args.out}")
 

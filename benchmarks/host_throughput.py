@@ -43,7 +43,6 @@ import contextlib
 import dataclasses
 import importlib.metadata
 import pathlib
-import shlex
 import statistics
 import sys
 import time
@@ -54,7 +53,8 @@ sys.path.insert(0, str(ROOT.parent))
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
-from maze_throughput import machine_info, write_json  # noqa: E402
+from common import machine_info, summary, timed, write_json  # noqa: E402
+from host_report import PHASES, print_readme, print_report  # noqa: E402
 
 from sims.aircombat.host_env import PoolHostEnv, make_host_env  # noqa: E402
 from sims.aircombat.pool import default_num_workers  # noqa: E402
@@ -64,7 +64,6 @@ from tart_jax.config import ALGORITHMS, TrainConfig, config_for  # noqa: E402
 from tart_jax.host_driver import INFO_ARRAYS, SeedBatch, make_host_train  # noqa: E402
 
 QUICK_NETWORK = dict(num_epochs=1, state_dim=32, hidden=32, code_dim=16, num_codes=8)  # --quick: tiny sizes
-PHASES = ("env", "policy", "learn")
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -215,17 +214,6 @@ class Rollouts:
         return jax.block_until_ready((carries, transitions))[0]
 
 
-def timed(call, *args):
-    """(seconds, outputs) of one call, blocked until ready."""
-    start = time.perf_counter()
-    outputs = jax.block_until_ready(call(*args))
-    return time.perf_counter() - start, outputs
-
-
-def summary(values: list[float]) -> dict:
-    return {"median": statistics.median(values), "min": min(values), "max": max(values), "values": values}
-
-
 def bench_algorithm(algo: str, args: argparse.Namespace, pools: dict) -> dict:
     """Figures 1-4 of one algorithm on the shared pools (module docstring)."""
     config = train_config(algo, args)
@@ -253,8 +241,18 @@ def bench_algorithm(algo: str, args: argparse.Namespace, pools: dict) -> dict:
 
     learner, carry = jax.block_until_ready(trainer.init(jax.random.PRNGKey(0)))
     half_carries = [half.carry(jax.random.PRNGKey(10 + h), pools["half"][h]) for h in (0, 1)]
-    names = ("pool_alone_s", "pool_alone_ends", "driver_s", "driver_env_s", "driver_ends", "pool_replay_s",
-             "pool_replay_ends", "split_s", "rollout_sync_s", "rollout_overlap_s")  # fmt: skip
+    names = (
+        "pool_alone_s",
+        "pool_alone_ends",
+        "driver_s",
+        "driver_env_s",
+        "driver_ends",
+        "pool_replay_s",
+        "pool_replay_ends",
+        "split_s",
+        "rollout_sync_s",
+        "rollout_overlap_s",
+    )
     record: dict = {name: [] for name in names}
     first: dict = {}
     with ThreadPoolExecutor(max_workers=2) as executor:
@@ -277,8 +275,11 @@ def bench_algorithm(algo: str, args: argparse.Namespace, pools: dict) -> dict:
                 continue
             for name, value in seconds.items():
                 record[name].append(value)
-            print(f"{algo} round {round_}: driver 2 {steps / seconds['driver_s']:.0f} env-steps/s, pool alone "
-                  f"{steps / seconds['pool_alone_s']:.0f}", flush=True)  # fmt: skip
+            print(
+                f"{algo} round {round_}: driver 2 {steps / seconds['driver_s']:.0f} env-steps/s, pool alone "
+                f"{steps / seconds['pool_alone_s']:.0f}",
+                flush=True,
+            )
     rate = lambda key: summary([steps / s for s in record[key]])  # noqa: E731
     split = {phase: summary([s[phase] / steps * 1e6 for s in record["split_s"]]) for phase in (*PHASES, "total")}
     shares = {phase: summary([s[phase] / s["total"] for s in record["split_s"]]) for phase in PHASES}
@@ -310,79 +311,6 @@ def bench_algorithm(algo: str, args: argparse.Namespace, pools: dict) -> dict:
     return result
 
 
-def cell(figure: dict) -> str:
-    return f"{figure['median']:.0f} ({figure['min']:.0f}-{figure['max']:.0f})"
-
-
-def print_report(machine: dict, args: argparse.Namespace, results: dict) -> None:
-    """The tables of figures 1-4."""
-    print(f"\nmachine: nproc={machine['nproc']}, cpu={machine['cpu_model']}, jax {machine['jax_version']}, "
-          f"jsbsim {machine['jsbsim_version']}, devices={machine['jax_devices']}, load average "
-          f"{machine['load_average_start']} -> {machine['load_average_end']}")  # fmt: skip
-    print(f"pool: {args.num_envs} {args.scenario} envs, {args.workers} workers; T = {args.rollout_steps} "
-          f"({args.num_envs * args.rollout_steps} env steps per update); median (min-max) of {args.reps} rounds "
-          "after 1 warm-up round")  # fmt: skip
-    print("\n1-2. env-steps/s: the bare pool (random actions; the driver's own actions replayed), driver 2's update")
-    print(f"{'algo':>6} {'pool alone':>20} {'pool, driver actions':>21} {'driver 2 update':>20} {'driver / pool':>14} "
-          f"{'env share':>10} {'compile s':>10}")  # fmt: skip
-    for algo, r in results.items():
-        print(f"{algo:>6} {cell(r['pool_alone']):>20} {cell(r['pool_alone_policy_actions']):>21} "
-              f"{cell(r['driver']):>20} {r['driver_over_pool_alone']:>13.2f}x "
-              f"{r['driver_env_share']['median']:>10.0%} {r['compile_s']['driver']:>10.1f}")  # fmt: skip
-    for algo, r in results.items():
-        ends = r["episode_ends_per_1000_env_steps"]
-        print(f"{algo:>6} episode ends per 1000 env steps: pool alone {ends['pool_alone']:.1f}, replayed "
-              f"{ends['pool_replay']:.1f}, driver 2 {ends['driver']:.1f}")  # fmt: skip
-    print("\n3. time per env step, us (share of the update), the rebuilt update timed by phase; pool alone for scale")
-    print(f"{'algo':>6} {'env':>16} {'policy':>16} {'learn':>16} {'total':>8} {'env-steps/s':>12} "
-          f"{'pool alone us':>14}")  # fmt: skip
-    for algo, r in results.items():
-        us, share = r["split_us_per_env_step"], r["split_shares"]
-        cells = [f"{us[p]['median']:.0f} ({share[p]['median']:.0%})" for p in PHASES]
-        print(f"{algo:>6} {cells[0]:>16} {cells[1]:>16} {cells[2]:>16} {us['total']['median']:>8.0f} "
-              f"{r['split_update']['median']:>12.0f} {1e6 / r['pool_alone']['median']:>14.0f}")  # fmt: skip
-    half = args.num_envs // 2
-    print(f"\n4. rollout env-steps/s (decide + step + record, no learn): one pool of {args.num_envs} envs x "
-          f"{args.workers} workers, synchronous, against two pools of {half} envs x {args.half_workers} worker(s), "
-          "one half stepped in a thread while the other decides")  # fmt: skip
-    print(f"{'algo':>6} {'synchronous':>20} {'overlapped halves':>20} {'overlap / sync':>15}")
-    for algo, r in results.items():
-        print(f"{algo:>6} {cell(r['rollout_sync']):>20} {cell(r['rollout_overlap']):>20} "
-              f"{r['overlap_over_sync']:>14.2f}x")  # fmt: skip
-
-
-def print_readme(machine: dict, args: argparse.Namespace, results: dict, wall_s: float) -> None:
-    """A markdown snippet for benchmarks/README.md (the figures of this run)."""
-    command = shlex.join(["python", "benchmarks/host_throughput.py", *sys.argv[1:]])
-    half = args.num_envs // 2
-    lines = [
-        "## Host-driver throughput (benchmarks/host_throughput.py)", "",
-        f"Machine: {machine['nproc']} cores ({machine['cpu_model']}), jax {machine['jax_version']}, jsbsim "
-        f"{machine['jsbsim_version']}, load average {machine['load_average_start']} at the start. Command: "
-        f"`{command}` ({wall_s:.0f} s wall). {args.num_envs} {args.scenario.capitalize()} envs, "
-        f"{args.workers} workers, T = {args.rollout_steps}; median (min-max) of {args.reps} rounds after a warm-up.",
-        "",
-        "| algo | pool alone env-steps/s | pool, driver's actions | driver 2 env-steps/s | driver / pool | "
-        "env / policy / learn us per env step | shares | overlap / sync rollout |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|",
-    ]  # fmt: skip
-    for algo, r in results.items():
-        us, share = r["split_us_per_env_step"], r["split_shares"]
-        lines.append(
-            f"| `{algo}` | {cell(r['pool_alone'])} | {cell(r['pool_alone_policy_actions'])} | {cell(r['driver'])} | "
-            f"**{r['driver_over_pool_alone']:.2f}x** | "
-            + " / ".join(f"{us[p]['median']:.0f}" for p in PHASES) + " | "
-            + " / ".join(f"{share[p]['median']:.0%}" for p in PHASES) + f" | **{r['overlap_over_sync']:.2f}x** |"
-        )  # fmt: skip
-    overlap = (
-        f"Overlap: two pools of {half} envs x {args.half_workers} worker(s), one stepped in a thread while the "
-        f"main thread decides for the other (half-batch policy), against one pool of {args.num_envs} envs x "
-        f"{args.workers} workers and the full-batch policy; rollout only (decide + step + record), no learn."
-    )
-    lines += ["", overlap]
-    print("\n--- markdown for benchmarks/README.md ---\n" + "\n".join(lines) + "\n---")
-
-
 def main() -> None:
     args = parse_args()
     wall = time.perf_counter()
@@ -396,9 +324,11 @@ def main() -> None:
         pools = {
             "train": stack.enter_context(make_host_env(args.scenario, args.num_envs, args.workers, seed=0)),
             "alone": stack.enter_context(make_pool(args.scenario, args.num_envs, args.workers, seed=0)),
-            "half": [stack.enter_context(PoolHostEnv(make_pool(args.scenario, half, args.half_workers, seed=s)))
-                     for s in (0, half)],
-        }  # fmt: skip
+            "half": [
+                stack.enter_context(PoolHostEnv(make_pool(args.scenario, half, args.half_workers, seed=s)))
+                for s in (0, half)
+            ],
+        }
         results = {algo: bench_algorithm(algo, args, pools) for algo in args.algorithms}
     wall_s = time.perf_counter() - wall
     machine["load_average_end"] = round(os.getloadavg()[0], 2)

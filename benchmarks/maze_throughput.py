@@ -26,7 +26,6 @@ import gc
 import json
 import pathlib
 import statistics
-import subprocess
 import sys
 import tempfile
 import time
@@ -34,6 +33,7 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
+from common import machine_info, proc_status_kib, reset_peak_rss, run_json, write_json
 
 from envs_jax import maze
 from envs_jax.maze import layouts
@@ -76,23 +76,6 @@ def parse_args() -> argparse.Namespace:
 def tree_nbytes(tree) -> int:
     """Sum of the array leaves' nbytes (Python scalars such as params.horizon are left out)."""
     return int(sum(leaf.nbytes for leaf in jax.tree.leaves(tree) if hasattr(leaf, "nbytes")))
-
-
-def proc_status_kib(field: str) -> int:
-    """A `VmRSS` / `VmHWM` line of /proc/self/status, in KiB."""
-    for line in pathlib.Path("/proc/self/status").read_text().splitlines():
-        if line.startswith(field + ":"):
-            return int(line.split()[1])
-    raise KeyError(field)
-
-
-def reset_peak_rss() -> bool:
-    """Reset VmHWM to the current RSS (Linux >= 4.0 `clear_refs` 5), so a later VmHWM is this phase's peak."""
-    try:
-        pathlib.Path("/proc/self/clear_refs").write_text("5")
-        return True
-    except OSError:
-        return False
 
 
 def release_free_memory() -> None:
@@ -200,14 +183,6 @@ def dump_layouts(difficulty: str, path: pathlib.Path) -> None:
     np.savez(path, walls=walls, pairs=pairs & free[:, :, None] & free[:, None, :])
 
 
-def run_json(command: list[str]) -> dict:
-    """Run a child that prints one JSON line last; its stderr is shown when it fails."""
-    done = subprocess.run(command, capture_output=True, text=True)  # inherits os.environ, XLA_FLAGS included
-    if done.returncode:
-        raise RuntimeError(f"{' '.join(command)} failed ({done.returncode}):\n{done.stderr[-4000:]}")
-    return json.loads(done.stdout.strip().splitlines()[-1])
-
-
 def bench_jax_fresh(difficulty: str, num_envs: int, reps: int) -> dict:
     """`bench_jax` with RSS growth, in a fresh process: in this one, memory that earlier runs freed is
     reused without showing as growth (Hard at 4096 envs: 9.0 KB/env fresh, 1.4 KB/env after Medium)."""
@@ -226,18 +201,6 @@ def bench_pogema(difficulty: str, args, tmp: pathlib.Path) -> dict:
     background = layouts.DIFFICULTIES[difficulty].num_background_agents
     command = [args.pogema_python, str(ROOT / "pogema_peer.py"), "--layouts", str(path), "--background"]
     return run_json(command + [str(background), "--reps", str(args.reps), "--min-seconds", str(args.pogema_seconds)])
-
-
-def machine_info() -> dict:
-    """Cores, CPU model, jax version and devices, for the record."""
-    models = [line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo") if line.startswith("model name")]
-    return {
-        "nproc": len(os.sched_getaffinity(0)),
-        "cpu_model": models[0] if models else "unknown",
-        "jax_version": jax.__version__,
-        "jax_devices": [str(d) for d in jax.devices()],
-        "xla_flags": os.environ.get("XLA_FLAGS", ""),
-    }
 
 
 def print_report(results: dict, machine: dict) -> None:
@@ -273,14 +236,6 @@ def verdict(difficulty: str, runs: list[dict]) -> dict:
     ratio = next((r["ratio"] for r in runs if r["num_envs"] == TARGET_ENVS), None)
     passed = "n/a" if ratio is None else "PASS" if ratio >= TARGET_RATIO[difficulty] else "FAIL"
     return {"required": TARGET_RATIO[difficulty], "ratio": ratio, "verdict": passed}
-
-
-def write_json(path: pathlib.Path, data: dict) -> None:
-    """Atomic write: a temporary file in the same directory, then os.replace."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(data, indent=2))
-    os.replace(tmp, path)
 
 
 def main() -> None:

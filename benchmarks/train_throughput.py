@@ -47,16 +47,16 @@ import time
 import jax
 import jax.numpy as jnp
 import optax
-from maze_throughput import machine_info, proc_status_kib, reset_peak_rss, run_json, write_json
+from common import machine_info, proc_status_kib, reset_peak_rss, run_json, write_json
+from train_report import print_algorithms, print_report, summarize
 
 import envs_jax.maze as maze
-from tart_jax import baselines, ppo
+from tart_jax import baselines, objective, ppo
 from tart_jax.baselines import offpolicy
 from tart_jax.config import TrainConfig, config_for
 
 ROOT = pathlib.Path(__file__).resolve().parent
 ALGORITHMS = ("tart", "hppo", "paddpg", "pdqn", "mpdqn", "hyar")
-TARGETS = {"tart_over_hppo": 0.7, "fused_over_separate": 1.5, "device_over_host": 1.0, "device_over_host_16": 3.0}
 FORWARDED = ("difficulty", "rollout_steps", "envs_per_minibatch", "chunk_env_steps", "reps", "fused_steps")
 
 
@@ -117,10 +117,13 @@ def rate_summary(first: float, seconds: list[float], work: int, unit: str) -> di
     """Median, min and max of `work` / seconds, and the compile time first - median(seconds)."""
     rates = [work / s for s in seconds]
     return {
-        f"{unit}_per_s": statistics.median(rates), f"{unit}_per_s_min": min(rates),
-        f"{unit}_per_s_max": max(rates), "first_call_s": first, "call_s": seconds,
+        f"{unit}_per_s": statistics.median(rates),
+        f"{unit}_per_s_min": min(rates),
+        f"{unit}_per_s_max": max(rates),
+        "first_call_s": first,
+        "call_s": seconds,
         "compile_s": first - statistics.median(seconds),
-    }  # fmt: skip
+    }
 
 
 def repeat(step, times: int):
@@ -220,11 +223,13 @@ def bench_algorithm(algo: str, num_envs: int, args: argparse.Namespace) -> dict:
     first, seconds, _ = time_calls(jax.jit(update_chunk), state, args.reps)
     env_steps = config.num_envs * config.rollout_steps * config.updates_per_chunk
     return {
-        "algo": algo, "config": dataclasses.asdict(config), "offpolicy": settings,
+        "algo": algo,
+        "config": dataclasses.asdict(config),
+        "offpolicy": settings,
         "env_steps": rate_summary(first, seconds, env_steps, "env_steps"),
         "gradient_steps": rate_summary(first, seconds, gradient_steps, "gradient_steps"),
         "gradient_steps_per_update": gradient_steps // config.updates_per_chunk,
-    }  # fmt: skip
+    }
 
 
 def make_optimizer_step(loss_fn, optimizer: optax.GradientTransformation):
@@ -250,8 +255,10 @@ def bench_fused(parts: ppo.TrainerParts, config: TrainConfig, runner, rollout, a
     columns = jax.random.permutation(column_key, config.num_envs)[: config.envs_per_minibatch]
     batch = jax.tree.map(lambda x: x[:, columns], data)
     fused = make_optimizer_step(parts.loss_fn, parts.optimizer)
-    separate = [make_optimizer_step(ppo.make_loss_fn(config, parts.agent, (term,)), parts.optimizer) for term in
-                ("rl", "nce", "vq")]  # fmt: skip
+    separate = [
+        make_optimizer_step(objective.make_loss_fn(config, parts.agent, (term,)), parts.optimizer)
+        for term in ("rl", "nce", "vq")
+    ]
 
     def run(steps):
         def call(state):
@@ -277,79 +284,12 @@ def forward(args: argparse.Namespace) -> list[str]:
     return [f"--{name.replace('_', '-')}={getattr(args, name)}" for name in FORWARDED]
 
 
-def print_algorithms(algorithms: dict, num_envs: int) -> None:
-    """Figure 5's table."""
-    print(f"\n5. every algorithm at {num_envs} envs: env-steps/s and gradient-steps/s of update_chunk, median")
-    # the peer of this figure is H-PPO, measured in the same run (its own fresh process)
-    peer = algorithms.get("hppo", {}).get("env_steps", {}).get("env_steps_per_s")
-    print(f"{'algo':>7} {'env-steps/s':>12} {'vs H-PPO':>9} {'gradient-steps/s':>17} {'grad steps / update':>20} "
-          f"{'compile s':>9}")  # fmt: skip
-    for algo, r in algorithms.items():
-        env_rate, grad_rate = r["env_steps"]["env_steps_per_s"], r["gradient_steps"]["gradient_steps_per_s"]
-        ratio = f"{env_rate / peer:.2f}x" if peer else "-"
-        print(f"{algo:>7} {env_rate:>12.3g} {ratio:>9} {grad_rate:>17.3g} {r['gradient_steps_per_update']:>20} "
-              f"{r['env_steps']['compile_s']:>9.1f}")  # fmt: skip
-
-
 def child(algo: str, num_envs: int, figures: str, args: argparse.Namespace) -> dict:
     """bench_child in a fresh process (same flags), so memory peaks and compile caches are its own."""
     result = run_json([sys.executable, __file__, *forward(args), "--child", algo, str(num_envs), figures])
     line = f"{algo} {num_envs} envs: {result['device']['env_steps_per_s']:.3g} env-steps/s on device"
     print(line + (f", {result['host']['env_steps_per_s']:.3g} host loop" if "host" in result else ""), flush=True)
     return result
-
-
-def verdict(value: float, target: float) -> str:
-    return f"{value:.2f}x (target >= {target}x: {'PASS' if value >= target else 'FAIL'})"
-
-
-def summarize(train: dict, loops: dict, fused: dict) -> dict:
-    """The ratios of the three comparisons, with their PASS / FAIL against TARGETS."""
-    rate = lambda r, part="device": r[part]["env_steps_per_s"]  # noqa: E731
-    summary = {"tart_over_hppo": {n: rate(t["tart"]) / rate(t["hppo"]) for n, t in train.items()}}
-    summary["device_over_host"] = {n: rate(r) / rate(r, "host") for n, r in loops.items()}
-    rollout = {n: rate(r, "device_rollout") / rate(r, "host_rollout") for n, r in loops.items()}
-    summary["device_over_host_rollout"] = rollout
-    summary["fused_over_separate"] = fused["speedup"]
-    summary["verdicts"] = {
-        "tart_over_hppo": {n: verdict(x, TARGETS["tart_over_hppo"]) for n, x in summary["tart_over_hppo"].items()},
-        "fused_over_separate": verdict(fused["speedup"], TARGETS["fused_over_separate"]),
-        "device_over_host": {
-            n: verdict(x, TARGETS["device_over_host_16" if n <= 16 else "device_over_host"])
-            for n, x in summary["device_over_host"].items()
-        },
-    }
-    return summary
-
-
-def print_report(machine: dict, train: dict, loops: dict, fused: dict, summary: dict) -> None:
-    """Tables of figures 1-4 and the verdicts."""
-    print(f"\nmachine: nproc={machine['nproc']}, cpu={machine['cpu_model']}, jax {machine['jax_version']}, ", end="")
-    print(f"devices={machine['jax_devices']}, XLA_FLAGS={machine['xla_flags']!r}")
-    cell = lambda r: f"{r['env_steps_per_s']:.3g} ({r['env_steps_per_s_min']:.3g}-{r['env_steps_per_s_max']:.3g})"  # noqa: E731
-    mib = lambda b: "-" if b is None else f"{b / 2**20:.0f}"  # noqa: E731
-    print("\n1. training env-steps/s, median (min-max); 4. compile s, peak RSS growth MiB (compile+run / steady)")
-    print(f"{'envs':>6} {'minibatches':>11} {'algo':>5} {'env-steps/s':>26} ", end="")
-    print(f"{'compile s':>9} {'RSS MiB':>11} {'dev MiB':>7}")
-    for n, pair in train.items():
-        for algo, r in pair.items():
-            memory = r["memory"]
-            rss = f"{mib(memory['rss_growth_bytes'])} / {mib(memory['steady_rss_growth_bytes'])}"
-            print(f"{n:>6} {r['config']['num_minibatches']:>11} {algo:>5} {cell(r['device']):>26} ", end="")
-            print(f"{r['device']['compile_s']:>9.1f} {rss:>11} {mib(memory['device_peak_bytes']):>7}")
-        print(f"{'':>6} TART / H-PPO: {summary['verdicts']['tart_over_hppo'][n]}")
-    print(f"\n2. one minibatch of {fused['minibatch_rows']} rows (T x env columns), ms per combined update")
-    for name in ("fused", "separate"):
-        r = fused[name]
-        print(f"{name:>9}: {r['ms_per_update']:.2f} ms ({r['updates_per_s']:.3g} updates/s), ", end="")
-        print(f"compile {r['compile_s']:.1f} s")
-    print(f"fused / separate: {summary['verdicts']['fused_over_separate']}")
-    print("\n3. TART env-steps/s: on-device update_chunk against one jitted call per env step (host loop)")
-    print(f"{'envs':>6} {'on device':>26} {'host loop':>26} {'ratio':>30} {'rollout only: ratio':>20}")
-    for n, r in loops.items():
-        ratio = summary["verdicts"]["device_over_host"][n]
-        print(f"{n:>6} {cell(r['device']):>26} {cell(r['host']):>26} {ratio:>30} ", end="")
-        print(f"{summary['device_over_host_rollout'][n]:>19.2f}x")
 
 
 def main() -> None:
@@ -362,8 +302,12 @@ def main() -> None:
         return
     machine = machine_info()
     if args.algorithms_only:
-        algorithms = {algo: run_json([sys.executable, __file__, *forward(args), "--child", algo,
-                                      str(args.algorithm_envs), "algorithm"]) for algo in args.algorithms}  # fmt: skip
+        algorithms = {
+            algo: run_json(
+                [sys.executable, __file__, *forward(args), "--child", algo, str(args.algorithm_envs), "algorithm"]
+            )
+            for algo in args.algorithms
+        }
         print_algorithms(algorithms, args.algorithm_envs)
         settings = {k: v for k, v in vars(args).items() if k not in ("out", "child")}
         out = pathlib.Path(args.out)
@@ -385,8 +329,12 @@ def main() -> None:
         if num_envs in args.loop_envs:
             loops[num_envs] = results["tart"]
     fused = loops[min(args.loop_envs)].pop("fused_update")
-    algorithms = {algo: run_json([sys.executable, __file__, *forward(args), "--child", algo,
-                                  str(args.algorithm_envs), "algorithm"]) for algo in args.algorithms}  # fmt: skip
+    algorithms = {
+        algo: run_json(
+            [sys.executable, __file__, *forward(args), "--child", algo, str(args.algorithm_envs), "algorithm"]
+        )
+        for algo in args.algorithms
+    }
     summary = summarize(train, loops, fused)
     print_report(machine, train, loops, fused, summary)
     print_algorithms(algorithms, args.algorithm_envs)

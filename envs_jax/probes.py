@@ -99,8 +99,10 @@ class ProbeEnv(Environment):
             ObsField("vector", (len(VECTOR_FEATURES),), VECTOR),
             ObsField("action_mask", (NUM_OPTIONS,), MASK),
         ),
-        num_options=NUM_OPTIONS, continuous_dim=2, dynamics_features="vector",
-    )  # fmt: skip
+        num_options=NUM_OPTIONS,
+        continuous_dim=2,
+        dynamics_features="vector",
+    )
 
     def observation_space(self, params: ProbeParams) -> gymnasium.spaces.Dict:
         m = self.obs_size
@@ -211,8 +213,9 @@ class MemoryProbe(ProbeEnv):
         return self._finish(state, reward, last, invalid, previous, params)
 
 
-def make_params(horizon: int, decoy_value: float = 0.0, masked: bool = False, show_context: bool = False,
-                show_previous: bool = True) -> ProbeParams:  # fmt: skip
+def make_params(
+    horizon: int, decoy_value: float = 0.0, masked: bool = False, show_context: bool = False, show_previous: bool = True
+) -> ProbeParams:
     """The default targets; `masked` makes option 2 unavailable in context 2; `show_context` keeps c visible."""
     if horizon < 1:
         raise ValueError(f"horizon must be >= 1, got {horizon}")
@@ -240,8 +243,9 @@ def make_masked_bandit() -> tuple[HybridBandit, ProbeParams]:
     return make_hybrid_bandit(masked=True)
 
 
-def make_two_step_probe(decoy_value: float = 0.0, horizon: int = 2, show_context: bool = False
-                        ) -> tuple[TwoStepProbe, ProbeParams]:  # fmt: skip
+def make_two_step_probe(
+    decoy_value: float = 0.0, horizon: int = 2, show_context: bool = False
+) -> tuple[TwoStepProbe, ProbeParams]:
     """(env, params) of the two-step probe; horizon = 1 truncates every episode after step 1.
 
     show_context=True keeps c in the step-2 observation: the Markov variant. Without it, step 2 hides c, so a
@@ -307,14 +311,20 @@ class BoxBandit(Environment):
     num_actions = BOX_NUM_OPTIONS
     spec = EnvSpec(
         observation=(ObsField("features", (BOX_NUM_CONTEXTS,), VECTOR),),
-        num_options=BOX_NUM_OPTIONS, continuous_dim=BOX_CONTINUOUS_DIM, continuous_low=0.0, continuous_high=1.0,
-    )  # fmt: skip
+        num_options=BOX_NUM_OPTIONS,
+        continuous_dim=BOX_CONTINUOUS_DIM,
+        continuous_low=0.0,
+        continuous_high=1.0,
+    )
 
     def reset_env(self, key: jax.Array, params: BoxParams) -> tuple[dict, ProbeState]:
         state = ProbeState(
-            context=jax.random.randint(key, (), 0, BOX_NUM_CONTEXTS, jnp.int32), previous_option=jnp.int32(-1),
-            time=jnp.int32(0), episode_return=jnp.float32(0.0), invalid_options=jnp.int32(0),
-        )  # fmt: skip
+            context=jax.random.randint(key, (), 0, BOX_NUM_CONTEXTS, jnp.int32),
+            previous_option=jnp.int32(-1),
+            time=jnp.int32(0),
+            episode_return=jnp.float32(0.0),
+            invalid_options=jnp.int32(0),
+        )
         return self._observe(state), state
 
     def _observe(self, state: ProbeState) -> dict:
@@ -331,14 +341,18 @@ class BoxBandit(Environment):
         continuous = jnp.clip(jnp.asarray(continuous, jnp.float32), 0.0, 1.0)
         reward = self.reward(state.context, option, continuous, params)
         state = state.replace(time=state.time + 1, episode_return=state.episode_return + reward)
-        info = {"success": state.episode_return >= SUCCESS_THRESHOLD, "episode_return": state.episode_return,
-                "episode_length": state.time}  # fmt: skip
+        info = {
+            "success": state.episode_return >= SUCCESS_THRESHOLD,
+            "episode_return": state.episode_return,
+            "episode_length": state.time,
+        }
         return self._observe(state), state, reward, jnp.bool_(True), jnp.bool_(False), info
 
 
 def make_box_bandit(decoy_value: float = 1.0) -> tuple[BoxBandit, BoxParams]:
     """(env, params) of the [0, 1]^4 vector-only bandit (decoy_value = 1: the tied variant)."""
     return BoxBandit(), BoxParams(
-        target=jnp.asarray(BOX_TARGET, jnp.float32), target_option=jnp.arange(BOX_NUM_OPTIONS, dtype=jnp.int32),
+        target=jnp.asarray(BOX_TARGET, jnp.float32),
+        target_option=jnp.arange(BOX_NUM_OPTIONS, dtype=jnp.int32),
         decoy_value=decoy_value,
-    )  # fmt: skip
+    )

@@ -142,8 +142,9 @@ def make_session(config: AirCombatConfig, host_env) -> HostSession:
     train, num_seeds = config.train, config.seeds
     if config.algo in baselines.OFF_POLICY_ALGORITHMS:
         algorithm = baselines.make_algorithm(config.algo, train, config.offpolicy, host_env)
-        trainer = host_driver.make_offpolicy_host_train(algorithm, train, config.offpolicy, host_env,
-                                                        config.total_steps, num_seeds)  # fmt: skip
+        trainer = host_driver.make_offpolicy_host_train(
+            algorithm, train, config.offpolicy, host_env, config.total_steps, num_seeds
+        )
         policy, _ = offpolicy.greedy_policy(algorithm, host_env, 1)
         return HostSession(trainer.init, trainer.update, trainer.resume, trainer.template, policy, 0)
     trainer = host_driver.make_host_train(train, host_env, num_seeds)
@@ -154,10 +155,13 @@ def make_session(config: AirCombatConfig, host_env) -> HostSession:
 
     policy, _ = evaluation.tart_policy(train, host_env, 1, deterministic=config.eval_policy == "greedy")
     return HostSession(
-        lambda keys: PPOState(*trainer.init(keys)), update,
-        lambda state: PPOState(state.learner, trainer.resume(state.carry)), lambda: PPOState(*trainer.template()),
-        policy, train.num_codes if train.conditions_on_code and train.use_vq else 0,
-    )  # fmt: skip
+        lambda keys: PPOState(*trainer.init(keys)),
+        update,
+        lambda state: PPOState(state.learner, trainer.resume(state.carry)),
+        lambda: PPOState(*trainer.template()),
+        policy,
+        train.num_codes if train.conditions_on_code and train.use_vq else 0,
+    )
 
 
 def initial_memory(config: AirCombatConfig, num_envs: int):
@@ -174,13 +178,22 @@ def evaluate_seeds(config: AirCombatConfig, session: HostSession, eval_env, para
     policy = evaluation.seed_batched_policy(session.policy, config.seeds)
     memory = initial_memory(config, eval_env.num_envs)
     horizon = target_scenario(config).max_steps + 1
-    result = evaluation.evaluate_on_host(policy, memory, eval_env, params, jax.random.PRNGKey(config.seed),
-                                         max_steps=horizon, num_codes=session.num_codes)  # fmt: skip
+    result = evaluation.evaluate_on_host(
+        policy,
+        memory,
+        eval_env,
+        params,
+        jax.random.PRNGKey(config.seed),
+        max_steps=horizon,
+        num_codes=session.num_codes,
+    )
     summaries = []
     for seed in range(config.seeds):
         rows = slice(seed * episodes, (seed + 1) * episodes)
-        part = {"episode": {name: values[rows] for name, values in result["episode"].items()},
-                "option_counts": result["env_option_counts"][rows].sum(axis=0)}  # fmt: skip
+        part = {
+            "episode": {name: values[rows] for name, values in result["episode"].items()},
+            "option_counts": result["env_option_counts"][rows].sum(axis=0),
+        }
         if session.num_codes:
             part["code_counts"] = result["env_code_counts"][rows].sum(axis=0)
         summary = evaluation.summarize(part)
@@ -205,8 +218,10 @@ def run(config: AirCombatConfig, scenario: scenarios.ScenarioConfig | None = Non
     schedule = stages(config, num_chunks) if scenario is None else [(0, scenario)]
     evaluated = target_scenario(config) if scenario is None else scenario
     plan = ", ".join(f"{scenario.name} from chunk {first}" for first, scenario in schedule)
-    print(f"{config.name}: {config.algo} on {config.scenario}, {config.seeds} seeds x {config.train.num_envs} envs "
-          f"in one pool, {num_chunks} chunks of {chunk_steps:,} env steps per seed; training: {plan}")  # fmt: skip
+    print(
+        f"{config.name}: {config.algo} on {config.scenario}, {config.seeds} seeds x {config.train.num_envs} envs "
+        f"in one pool, {num_chunks} chunks of {chunk_steps:,} env steps per seed; training: {plan}"
+    )
     total_envs = config.seeds * config.train.num_envs
 
     def make_training_env(scenario):
@@ -223,8 +238,10 @@ def run(config: AirCombatConfig, scenario: scenarios.ScenarioConfig | None = Non
         session = make_session(config, host_env)
         if resuming:
             progress, state = Progress.restore(checkpointer, session.template())
-            print(f"resumed from checkpoint {progress.chunk} in {checkpointer.directory} "
-                  f"({progress.chunk} of {num_chunks} chunks done)")  # fmt: skip
+            print(
+                f"resumed from checkpoint {progress.chunk} in {checkpointer.directory} "
+                f"({progress.chunk} of {num_chunks} chunks done)"
+            )
         else:
             if config.resume:
                 print(f"no checkpoint in {checkpointer.directory}: starting a new run")
@@ -239,19 +256,41 @@ def run(config: AirCombatConfig, scenario: scenarios.ScenarioConfig | None = Non
         checkpointer.close()
     with make_eval_env(TEST_POOL, config.test_episodes) as test_env:
         summaries, result = evaluate_seeds(config, session, test_env, progress.best_params, config.test_episodes)
-    replays = write_replays(config, session, progress.best_params, result,
-                            lambda: make_eval_env(TEST_POOL, config.test_episodes), run_dir / "replays")  # fmt: skip
+    replays = write_replays(
+        config,
+        session,
+        progress.best_params,
+        result,
+        lambda: make_eval_env(TEST_POOL, config.test_episodes),
+        run_dir / "replays",
+    )
     statistics = outputs.write_final_metrics(run_dir, config, summaries, LEADING_METRICS)
     split = f"test episodes (evaluation pool {TEST_POOL}, {config.test_episodes} per seed)"
     return outputs.write_summary(
-        run_dir, config, progress, statistics, began, split, scenario=config.scenario,
-        curriculum=[[first, scenario.name] for first, scenario in schedule], replays=replays,
-    )  # fmt: skip
+        run_dir,
+        config,
+        progress,
+        statistics,
+        began,
+        split,
+        scenario=config.scenario,
+        curriculum=[[first, scenario.name] for first, scenario in schedule],
+        replays=replays,
+    )
 
 
-def train_chunks(config: AirCombatConfig, session: HostSession, host_env: StagedHostEnv, val_env, schedule,
-                 checkpointer: checkpointing.Checkpointer, progress: Progress, state, began: float,
-                 fresh: bool) -> None:  # fmt: skip
+def train_chunks(
+    config: AirCombatConfig,
+    session: HostSession,
+    host_env: StagedHostEnv,
+    val_env,
+    schedule,
+    checkpointer: checkpointing.Checkpointer,
+    progress: Progress,
+    state,
+    began: float,
+    fresh: bool,
+) -> None:
     """The host loop: chunks until the total, a progress line each, the curriculum's stage changes at chunk
     boundaries, validation + checkpoint + training outputs every eval_every chunks and at the end.
 
@@ -304,12 +343,15 @@ def same_episode(replayed: dict, tested: dict, rtol: float = 1e-5) -> bool:
     to `rtol` (its sum of 1800 step rewards rounds by batch size)."""
     if replayed.keys() != tested.keys():
         return False
-    return all(np.isclose(a, b, rtol=rtol, atol=0.0) if isinstance(a, float) else a == b
-               for a, b in ((replayed[k], tested[k]) for k in replayed))  # fmt: skip
+    return all(
+        np.isclose(a, b, rtol=rtol, atol=0.0) if isinstance(a, float) else a == b
+        for a, b in ((replayed[k], tested[k]) for k in replayed)
+    )
 
 
-def write_replays(config: AirCombatConfig, session: HostSession, params, result: dict, make_test_env: Callable,
-                  directory: Path) -> list:  # fmt: skip
+def write_replays(
+    config: AirCombatConfig, session: HostSession, params, result: dict, make_test_env: Callable, directory: Path
+) -> list:
     """Replays of the picked test episodes of every seed's best checkpoint (module docstring) -> their records."""
     from sims.aircombat.replay import EpisodeRecorder, plot_tracks, write_acmi
 
@@ -338,8 +380,15 @@ def write_replays(config: AirCombatConfig, session: HostSession, params, result:
         title = f"{config.name} seed {config.seed + seed}, test episode {index}: {outcome} ({episode['end_cause']})"
         write_acmi(directory / f"{stem}.acmi", recorder.frames, title=title)
         plot_tracks(directory / f"{stem}.png", recorder.frames, title=title)
-        records.append({"seed": config.seed + seed, "test_episode": index, "file": stem, "episode": episode,
-                        "matches_test": same_episode(episode, tested)})  # fmt: skip
+        records.append(
+            {
+                "seed": config.seed + seed,
+                "test_episode": index,
+                "file": stem,
+                "episode": episode,
+                "matches_test": same_episode(episode, tested),
+            }
+        )
     reporting.write_json({"replays": records}, directory / "replays.json")
     return [{key: record[key] for key in ("seed", "test_episode", "file", "matches_test")} for record in records]
 

@@ -76,7 +76,7 @@ PRESETS: dict[str, dict] = {
             "nce_envs": 8,
             "entropy_coef_continuous": 0.001,
             "torso": "gru",  # Bae et al.'s GRU-MLP policy and critic (LAG: GRU 128, chunks of 8 steps)
-        },  # fmt: skip
+        },
         "offpolicy": {"replay_size": 1_000_000, "learning_starts": 96_000},
     },
     "tiny": {
@@ -96,7 +96,7 @@ PRESETS: dict[str, dict] = {
             "warmup_updates": 1,
             "hidden": 32,
             "state_dim": 32,
-        },  # fmt: skip
+        },
         "offpolicy": {
             "replay_size": 256,
             "replay_batch": 8,
@@ -105,7 +105,7 @@ PRESETS: dict[str, dict] = {
             "hidden": 32,
             "vae_pretrain_steps": 2,
             "lsc_samples": 16,
-        },  # fmt: skip
+        },
     },
 }
 # fields that do not change what a run computes: they may differ between a run and its --resume
@@ -121,9 +121,15 @@ def resolve(config: AirCombatConfig) -> AirCombatConfig:
     """Fill the None fields, apply the layering rule and validate everything (ConfigError naming the field)."""
     preset = preset_config(config.preset)
     total_steps = preset.total_steps if config.total_steps is None else config.total_steps
-    config_layers.check_at_least(1, seeds=config.seeds, eval_every=config.eval_every, total_steps=total_steps,
-                                 eval_episodes=config.eval_episodes, test_episodes=config.test_episodes,
-                                 max_steps=config.max_steps)  # fmt: skip
+    config_layers.check_at_least(
+        1,
+        seeds=config.seeds,
+        eval_every=config.eval_every,
+        total_steps=total_steps,
+        eval_episodes=config.eval_episodes,
+        test_episodes=config.test_episodes,
+        max_steps=config.max_steps,
+    )
     config_layers.check_at_least(0, replays_per_seed=config.replays_per_seed, num_workers=config.num_workers)
     if config.scenario not in SCENARIOS:
         raise ConfigError(f"scenario must be one of {sorted(SCENARIOS)}, got {config.scenario!r}")

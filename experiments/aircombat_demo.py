@@ -56,8 +56,11 @@ def run(config: DemoConfig) -> dict:
     title = f"{config.scenario}: {config.ownship} ownship vs {env.scenario.opponent_name}, seed {config.seed}"
     write_acmi(config.out_dir / "replay.acmi", recorder.frames, title=title)
     plot_tracks(config.out_dir / "tracks.png", recorder.frames, title=title)
-    summary = {"config": {k: str(v) for k, v in dataclasses.asdict(config).items()}, "episode": info["episode"],
-               "events": events}  # fmt: skip
+    summary = {
+        "config": {k: str(v) for k, v in dataclasses.asdict(config).items()},
+        "episode": info["episode"],
+        "events": events,
+    }
     tmp = config.out_dir / "episode.json.tmp"
     tmp.write_text(json.dumps(summary, indent=2))
     os.replace(tmp, config.out_dir / "episode.json")

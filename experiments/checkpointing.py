@@ -80,8 +80,11 @@ class Checkpointer:
                 shutil.move(self.directory / str(step), aside)
                 self.manager.reload()
                 first_line = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
-                print(f"checkpoint {step} in {self.directory} does not restore ({type(error).__name__}: "
-                      f"{first_line[:200]}); moved to {aside}, trying the one before it", file=sys.stderr)  # fmt: skip
+                print(
+                    f"checkpoint {step} in {self.directory} does not restore ({type(error).__name__}: "
+                    f"{first_line[:200]}); moved to {aside}, trying the one before it",
+                    file=sys.stderr,
+                )
         return None
 
     def save(self, step: int, tree: dict) -> None:

@@ -144,8 +144,10 @@ def explicit_fields(cls, argv: list[str]) -> set[str]:
     """The dotted names of the fields the flags of `argv` set ({"algo", "train.warmup_updates"}): `--a.b-c`,
     `--a.b_c=1` and a boolean's `--a.no-b-c` all name `a.b_c`. argv is one tyro accepted for `cls`."""
     names = {f.name: f for f in dataclasses.fields(cls)}
-    sections = {section: {f.name for f in dataclasses.fields(section_cls)}
-                for section, section_cls in (("train", TrainConfig), ("offpolicy", OffPolicyConfig))}  # fmt: skip
+    sections = {
+        section: {f.name for f in dataclasses.fields(section_cls)}
+        for section, section_cls in (("train", TrainConfig), ("offpolicy", OffPolicyConfig))
+    }
     given = set()
     for token in argv:
         if not token.startswith("--") or token == "--":
@@ -178,10 +180,12 @@ def inferred_layers(cls, for_algo: Callable, algo: str, given, preset_values):
     names = [f.name for f in dataclasses.fields(cls)]
     base, algo_values = cls(), for_algo(algo)
     switches = {name for name in names if getattr(algo_values, name) != getattr(base, name)}
-    preset_fields = {name: getattr(preset_values, name) for name in names
-                     if name not in switches and getattr(preset_values, name) != getattr(base, name)}  # fmt: skip
-    user_fields = {name: getattr(given, name) for name in names
-                   if getattr(given, name) != getattr(preset_values, name)}  # fmt: skip
+    preset_fields = {
+        name: getattr(preset_values, name)
+        for name in names
+        if name not in switches and getattr(preset_values, name) != getattr(base, name)
+    }
+    user_fields = {name: getattr(given, name) for name in names if getattr(given, name) != getattr(preset_values, name)}
     return for_algo(algo, **{**preset_fields, **user_fields})
 
 
@@ -227,8 +231,9 @@ def resolve_sections(config, preset):
         train = resolve_train(config.algo, config.train, preset.train)
         offpolicy = resolve_offpolicy(config.algo, config.offpolicy, preset.offpolicy)
     if config.algo in OFF_POLICY_ALGORITHMS and offpolicy.replay_size % train.num_envs:
-        raise ConfigError(f"offpolicy.replay_size ({offpolicy.replay_size}) must be a multiple of train.num_envs "
-                          f"({train.num_envs})")  # fmt: skip
+        raise ConfigError(
+            f"offpolicy.replay_size ({offpolicy.replay_size}) must be a multiple of train.num_envs ({train.num_envs})"
+        )
     return train, offpolicy
 
 
@@ -280,8 +285,10 @@ def read_json(path: Path) -> dict:
     try:
         value = json.loads(Path(path).read_text())
     except json.JSONDecodeError as error:
-        raise ConfigError(f"{path} is not valid JSON ({error.msg} at line {error.lineno} column {error.colno}): "
-                          "a cut file? Restore it, or start a new run with --name") from None  # fmt: skip
+        raise ConfigError(
+            f"{path} is not valid JSON ({error.msg} at line {error.lineno} column {error.colno}): "
+            "a cut file? Restore it, or start a new run with --name"
+        ) from None
     if not isinstance(value, dict):
         raise ConfigError(f"{path} holds {type(value).__name__}, not a JSON object")
     return value

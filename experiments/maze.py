@@ -149,9 +149,13 @@ def run(config: ExperimentConfig, make_train: Callable = ppo.make_train) -> dict
 
 
 def train_chunks(
-    config: ExperimentConfig, trainer: Trainer, checkpointer: checkpointing.Checkpointer, progress: Progress,
-    state: ppo.RunnerState, began: float,
-) -> None:  # fmt: skip
+    config: ExperimentConfig,
+    trainer: Trainer,
+    checkpointer: checkpointing.Checkpointer,
+    progress: Progress,
+    state: ppo.RunnerState,
+    began: float,
+) -> None:
     """The host loop: chunks until the total, a progress line each, validation + checkpoint + training outputs
     every eval_every chunks and at the end. Updates `progress` in place; state has the padded seed axis."""
     mesh, train, run_dir = trainer.mesh, config.train, Path(config.out_dir) / config.name
@@ -200,8 +204,11 @@ def write_final_outputs(
         "best checkpoints)",
     )
     blockage = render_resolved_blockage(run_dir / "blockage.png", config, result, walls)
-    print(f"wrote {blockage}: a Penetration that resolved a blockage" if blockage else
-          "no test episode resolved a blockage by Penetration: no blockage.png")  # fmt: skip
+    print(
+        f"wrote {blockage}: a Penetration that resolved a blockage"
+        if blockage
+        else "no test episode resolved a blockage by Penetration: no blockage.png"
+    )
     split = f"test layouts ({config.eval_episodes} episodes per seed)"
     return outputs.write_summary(run_dir, config, progress, statistics, began, split, difficulty=config.difficulty)
 
@@ -221,10 +228,15 @@ def render_resolved_blockage(path_to_png: Path, config: ExperimentConfig, result
     agent = paths["agent"][: length + 1, env_index]
     layout = int(paths["layout"][env_index])
     return render.render_episode(
-        walls[layout], agent, paths["goal"][env_index], agent[0], options,
-        background=paths["background"][: length + 1, env_index], path_to_png=path_to_png,
+        walls[layout],
+        agent,
+        paths["goal"][env_index],
+        agent[0],
+        options,
+        background=paths["background"][: length + 1, env_index],
+        path_to_png=path_to_png,
         title=f"{config.name}: seed {config.seed + seed}, test layout {layout}: a blockage resolved by Penetration",
-    )  # fmt: skip
+    )
 
 
 def parse_args(argv: list[str] | None = None) -> ExperimentConfig:

@@ -89,7 +89,7 @@ PRESETS: dict[str, dict] = {
             "hidden": 32,
             "vae_pretrain_steps": 2,
             "lsc_samples": 64,
-        },  # fmt: skip
+        },
     },
 }
 # fields that do not change what a run computes: they may differ between a run and its --resume
@@ -115,8 +115,9 @@ def resolve(config: ExperimentConfig) -> ExperimentConfig:
     """Fill the None fields, apply the algo rule and validate everything (ConfigError naming the field)."""
     preset = preset_config(config.preset)
     total_steps = preset.total_steps if config.total_steps is None else config.total_steps
-    config_layers.check_at_least(1, seeds=config.seeds, eval_every=config.eval_every,
-                                 eval_episodes=config.eval_episodes, total_steps=total_steps)  # fmt: skip
+    config_layers.check_at_least(
+        1, seeds=config.seeds, eval_every=config.eval_every, eval_episodes=config.eval_episodes, total_steps=total_steps
+    )
     name = config_layers.check_name(config.name or f"{config.difficulty}-{config.algo}")
     # one seed per device where there are enough (see experiments/__init__.py for why)
     default_devices = min(seeds.available_devices(), config.seeds)
@@ -124,8 +125,9 @@ def resolve(config: ExperimentConfig) -> ExperimentConfig:
     if not 1 <= num_devices <= seeds.available_devices():
         raise ConfigError(f"num_devices must be in [1, {seeds.available_devices()}] (local devices), got {num_devices}")
     train, offpolicy = config_layers.resolve_sections(config, preset)
-    return dataclasses.replace(config, total_steps=total_steps, name=name, num_devices=num_devices, train=train,
-                               offpolicy=offpolicy)  # fmt: skip
+    return dataclasses.replace(
+        config, total_steps=total_steps, name=name, num_devices=num_devices, train=train, offpolicy=offpolicy
+    )
 
 
 def check_run_dir(config: ExperimentConfig, run_dir: Path) -> None:

@@ -28,9 +28,17 @@ from envs_jax.maze import layouts, oracle, render
 
 SPLITS = ("train", "val", "test")
 METRICS = (
-    "success", "time_to_goal", "coverage", "penetrations_used", "boosts_used", "collisions", "blocked_moves",
-    "invalid_options", "oracle_time", "optimality_ratio",
-)  # fmt: skip
+    "success",
+    "time_to_goal",
+    "coverage",
+    "penetrations_used",
+    "boosts_used",
+    "collisions",
+    "blocked_moves",
+    "invalid_options",
+    "oracle_time",
+    "optimality_ratio",
+)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -159,8 +167,9 @@ def main(config: DemoConfig) -> dict:
         np.asarray(train_params.walls[0]), num_background_agents=spec.num_background_agents, start=start, goal=goal
     )
     optimal = render.optimal_path(heatmap_params, 0, start, goal)
-    graph = oracle.build_graph(np.asarray(train_params.walls[0]), int(train_params.option_budget),
-                               int(train_params.option_duration))  # fmt: skip
+    graph = oracle.build_graph(
+        np.asarray(train_params.walls[0]), int(train_params.option_budget), int(train_params.option_duration)
+    )
     oracle_route = oracle.oracle_path(graph, start, goal)
 
     key = jax.random.key(config.seed)

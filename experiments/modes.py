@@ -81,8 +81,14 @@ def check(config: ModesConfig) -> None:
     """ConfigError naming the first bad field."""
     if not config.run:
         raise ConfigError("--run needs at least one run directory")
-    config_layers.check_at_least(1, states=config.states, max_branch_time=config.max_branch_time, steps=config.steps,
-                                 code_steps=config.code_steps, pictures=config.pictures)  # fmt: skip
+    config_layers.check_at_least(
+        1,
+        states=config.states,
+        max_branch_time=config.max_branch_time,
+        steps=config.steps,
+        code_steps=config.code_steps,
+        pictures=config.pictures,
+    )
     config_layers.check_at_least(2, samples=config.samples)
     if config.steps is not None and config.code_steps > config.steps:
         raise ConfigError(f"code_steps ({config.code_steps}) must be <= steps ({config.steps})")
@@ -105,8 +111,9 @@ def read_saved(run_dir: Path) -> dict:
         raise ConfigError(f"{path} does not exist: --run takes a run directory of experiments.maze or .aircombat")
     saved = config_layers.read_json(path)
     if saved.get("algo") in OFF_POLICY_ALGORITHMS:
-        raise ConfigError(f"{run_dir} is a {saved['algo']} run: experiments.modes needs a PPO-family run (TART, an "
-                          "ablation, H-PPO)")  # fmt: skip
+        raise ConfigError(
+            f"{run_dir} is a {saved['algo']} run: experiments.modes needs a PPO-family run (TART, an ablation, H-PPO)"
+        )
     if not checkpointing.has_checkpoints(Path(run_dir) / "checkpoints"):
         raise ConfigError(f"{run_dir}/checkpoints holds no checkpoint: nothing trained to branch")
     return saved
@@ -175,9 +182,14 @@ def branch_seed(config: ModesConfig, run: ExperimentConfig, branchers, params, t
             f"{prefix}_options_used": np.swapaxes(shaped["frames"]["options_used"][:, :, rows], 1, 2),
         }
 
-    result = {"valid": np.asarray(point.alive), "mask": mask, "time": np.asarray(point.time),
-              "layout": np.asarray(point.env_state.layout), "goal": np.asarray(point.env_state.goal),
-              **branches(slice(1, 1 + num_options), "option")}  # fmt: skip
+    result = {
+        "valid": np.asarray(point.alive),
+        "mask": mask,
+        "time": np.asarray(point.time),
+        "layout": np.asarray(point.env_state.layout),
+        "goal": np.asarray(point.env_state.goal),
+        **branches(slice(1, 1 + num_options), "option"),
+    }
     if num_codes:
         result |= branches(slice(1 + num_options, per_state), "code")
     own_codes = shaped["code_index"][:, :, 0]  # (N, T) the policy's own choices along its unforced branch
@@ -188,9 +200,11 @@ def branch_seed(config: ModesConfig, run: ExperimentConfig, branchers, params, t
     floor_point = _restream(branching.repeat_points(point, 2), salt=1)
     floor = jax.device_get(sampled(params, floor_point, branching.no_intervention(2 * num), 0, 0))
     floor = jax.tree.map(lambda x: np.swapaxes(x.reshape((x.shape[0], num, 2, *x.shape[2:])), 0, 1), floor)
-    result |= {"floor_actions": np.swapaxes(floor["continuous"], 1, 2)[:, :, : train.history_len],
-               "floor_alive": np.swapaxes(floor["alive"][:, :-1], 1, 2)[:, :, : train.history_len],
-               "floor_end": floor["frames"]["agent"][:, -1]}  # fmt: skip
+    result |= {
+        "floor_actions": np.swapaxes(floor["continuous"], 1, 2)[:, :, : train.history_len],
+        "floor_alive": np.swapaxes(floor["alive"][:, :-1], 1, 2)[:, :, : train.history_len],
+        "floor_end": floor["frames"]["agent"][:, -1],
+    }
 
     # pi_c's own noise at the branch step: a_d and the code fixed to the greedy branch's, a_c resampled
     own_option = np.repeat(shaped["option"][:, 0, 0], config.samples)
@@ -205,8 +219,9 @@ def branch_seed(config: ModesConfig, run: ExperimentConfig, branchers, params, t
 def _restream(point: branching.BranchPoint, salt: int) -> branching.BranchPoint:
     """The points with key streams of their own (folded with `salt` and each row's index): each row draws afresh."""
     rows = jnp.arange(point.time.shape[0])
-    streams = jax.vmap(lambda stream, row: jax.random.fold_in(jax.random.fold_in(stream, salt), row))(point.stream,
-                                                                                                      rows)  # fmt: skip
+    streams = jax.vmap(lambda stream, row: jax.random.fold_in(jax.random.fold_in(stream, salt), row))(
+        point.stream, rows
+    )
     return point._replace(stream=streams)
 
 
@@ -263,15 +278,22 @@ def analyze(config: ModesConfig, run_dir: Path) -> dict:
         per_seed, arrays, pictures = branch_maze_run(config, run_dir, saved, out_dir, times)
     names = [name for name, _ in ROWS if name in per_seed[0]]
     summary = {
-        "run": str(run_dir), "domain": domain, "algo": saved["algo"],
-        "scenario": saved.get("scenario", saved.get("difficulty")), "seeds": len(per_seed),
-        "settings": {k: (str(v) if isinstance(v, Path) else v) for k, v in dataclasses.asdict(config).items()
-                     if k not in ("run", "out_dir")},
+        "run": str(run_dir),
+        "domain": domain,
+        "algo": saved["algo"],
+        "scenario": saved.get("scenario", saved.get("difficulty")),
+        "seeds": len(per_seed),
+        "settings": {
+            k: (str(v) if isinstance(v, Path) else v)
+            for k, v in dataclasses.asdict(config).items()
+            if k not in ("run", "out_dir")
+        },
         "mean": {name: modes_metrics.nanmean([m[name] for m in per_seed]) for name in names},
         "std": {name: nanstd([m[name] for m in per_seed]) for name in names},
-        "per_seed": per_seed, "pictures": [str(path) for path in pictures],
+        "per_seed": per_seed,
+        "pictures": [str(path) for path in pictures],
         "seconds": time.perf_counter() - began,
-    }  # fmt: skip
+    }
     reporting.write_npz(arrays, out_dir / "modes.npz")
     reporting.write_json(summary, out_dir / "modes.json")
     return summary
@@ -286,8 +308,13 @@ def nanstd(values: list[float]) -> float:
 def draw(config: ModesConfig, run: ExperimentConfig, branches: dict, walls: np.ndarray, out_dir: Path) -> list[Path]:
     """The branches of the states whose branches end in the most different cells, one PNG per state and kind."""
     written = []
-    kinds = [("options", [OPTION_NAMES[i] if i < len(OPTION_NAMES) else f"option {i}" for i in
-                          range(branches["mask"].shape[1])], branches["mask"])]  # fmt: skip
+    kinds = [
+        (
+            "options",
+            [OPTION_NAMES[i] if i < len(OPTION_NAMES) else f"option {i}" for i in range(branches["mask"].shape[1])],
+            branches["mask"],
+        )
+    ]
     if "code_path" in branches:
         codes = np.broadcast_to(branches["used_codes"], (len(branches["valid"]), len(branches["used_codes"])))
         kinds.insert(0, ("codes", [f"code {m}" for m in range(codes.shape[1])], codes))
@@ -298,13 +325,21 @@ def draw(config: ModesConfig, run: ExperimentConfig, branches: dict, walls: np.n
             paths = branches[f"{kind[:-1]}_path"][state]
             used = branches[f"{kind[:-1]}_options_used"][state]
             drawn = [(labels[r], paths[r], render.executed_options(used[r])) for r in np.flatnonzero(chosen[state])]
-            title = (f"{run.name}: {kind} forced at step {int(branches['time'][state])} of a test episode "
-                     f"(layout {int(branches['layout'][state])}), then {config.steps} {config.policy}d steps: "
-                     f"{int(distinct[state])} different end cells")  # fmt: skip
-            written.append(render.render_branches(
-                walls[int(branches["layout"][state])], drawn, paths[0, 0], branches["goal"][state],
-                path_to_png=out_dir / f"branches_{kind}_{rank}.png", title=title,
-            ))  # fmt: skip
+            title = (
+                f"{run.name}: {kind} forced at step {int(branches['time'][state])} of a test episode "
+                f"(layout {int(branches['layout'][state])}), then {config.steps} {config.policy}d steps: "
+                f"{int(distinct[state])} different end cells"
+            )
+            written.append(
+                render.render_branches(
+                    walls[int(branches["layout"][state])],
+                    drawn,
+                    paths[0, 0],
+                    branches["goal"][state],
+                    path_to_png=out_dir / f"branches_{kind}_{rank}.png",
+                    title=title,
+                )
+            )
     return written
 
 

@@ -54,8 +54,11 @@ def fingerprint(info: dict) -> np.ndarray:
     parts = []
     for name in replay.AIRCRAFT:
         side = info[name]
-        parts += [side["position_m"], side["velocity_mps"],
-                  [side["roll_rad"], side["pitch_rad"], side["heading_rad"], side["airspeed_mps"]]]  # fmt: skip
+        parts += [
+            side["position_m"],
+            side["velocity_mps"],
+            [side["roll_rad"], side["pitch_rad"], side["heading_rad"], side["airspeed_mps"]],
+        ]
     for missile in info["missiles"]:
         parts += [missile["position_m"], missile["velocity_mps"]]
     return np.concatenate([np.asarray(part, np.float64).ravel() for part in parts])
@@ -88,8 +91,19 @@ class Flight:
 
     def act(self, obs: list[dict], memory, keys, deterministic: bool, intervention: tart.Intervention, start):
         batch = {name: jnp.asarray(np.stack([o[name] for o in obs])) for name in obs[0]}
-        return jax.device_get(self.decide(self.agent, self.params, batch, memory[0], memory[1], jnp.asarray(start),
-                                          keys, deterministic, intervention))  # fmt: skip
+        return jax.device_get(
+            self.decide(
+                self.agent,
+                self.params,
+                batch,
+                memory[0],
+                memory[1],
+                jnp.asarray(start),
+                keys,
+                deterministic,
+                intervention,
+            )
+        )
 
 
 def step_key(seed: int, step: int, row: int | None = None) -> jax.Array:
@@ -160,10 +174,17 @@ def branch_state(flight: Flight, envs: list[AirCombatEnv], seed: int, branch_tim
                 jnp.asarray([options[r] if step == 0 else -1 for r in batch], jnp.int32),
                 jnp.asarray([codes[r] if step < settings.code_steps else -1 for r in batch], jnp.int32),
             )
-            keys = jnp.stack([step_key(seed, branch_time + step, r - len(branch_rows) if floor else None)
-                              for r in batch])  # fmt: skip
-            decision = flight.act([observations[r] for r in batch], tuple(m[batch] for m in memory), keys,
-                                  greedy and not floor, forced, [branch_time + step == 0] * len(batch))  # fmt: skip
+            keys = jnp.stack(
+                [step_key(seed, branch_time + step, r - len(branch_rows) if floor else None) for r in batch]
+            )
+            decision = flight.act(
+                [observations[r] for r in batch],
+                tuple(m[batch] for m in memory),
+                keys,
+                greedy and not floor,
+                forced,
+                [branch_time + step == 0] * len(batch),
+            )
             memory[0][batch], memory[1][batch] = decision["z_window"][:, 1:], decision["torso_state"]
             if not floor and flying[0, step]:  # the policy's own branch: its choices
                 codes_chosen.append(int(decision["code_index"][0]))
@@ -188,11 +209,21 @@ def branch_state(flight: Flight, envs: list[AirCombatEnv], seed: int, branch_tim
     parts = {"option": slice(1, 1 + num_options), "floor": slice(rows - 2, rows)}
     if num_codes:
         parts["code"] = slice(1 + num_options, 1 + num_options + num_codes)
-    result = {"valid": True, "mask": obs[ACTION_MASK], "time": branch_time, "samples": samples,
-              "own_codes": np.asarray(codes_chosen), "frames": frames}  # fmt: skip
+    result = {
+        "valid": True,
+        "mask": obs[ACTION_MASK],
+        "time": branch_time,
+        "samples": samples,
+        "own_codes": np.asarray(codes_chosen),
+        "frames": frames,
+    }
     for prefix, part in parts.items():
-        result |= {f"{prefix}_actions": actions_c[part, window], f"{prefix}_alive": flying[part, window],
-                   f"{prefix}_end": ends[part], f"{prefix}_position": positions[part]}  # fmt: skip
+        result |= {
+            f"{prefix}_actions": actions_c[part, window],
+            f"{prefix}_alive": flying[part, window],
+            f"{prefix}_end": ends[part],
+            f"{prefix}_position": positions[part],
+        }
     return result
 
 
@@ -210,8 +241,9 @@ def stack_states(states: list[dict | None]) -> dict:
     if template is None:
         raise RuntimeError("every test episode ended before its branch time: lower --max-branch-time")
     names = [name for name in template if name != "frames"]
-    filled = [state if state is not None else {name: np.zeros_like(template[name]) for name in names}
-              for state in states]  # fmt: skip
+    filled = [
+        state if state is not None else {name: np.zeros_like(template[name]) for name in names} for state in states
+    ]
     stacked = {name: np.stack([np.asarray(state[name]) for state in filled]) for name in names if name != "own_codes"}
     stacked["valid"] = np.array([state is not None for state in states])
     return stacked
@@ -227,8 +259,9 @@ def branch_run(config, run_dir: Path, saved: dict, out_dir: Path, times: np.ndar
     per_seed, arrays, pictures = [], {}, []
     for index in range(run.seeds):
         flight = Flight(agent, jax.tree.map(lambda leaf, i=index: leaf[i], best_params), run)
-        states = [branch_state(flight, envs, evaluation_seed(TEST_POOL) + i, int(t), config)
-                  for i, t in enumerate(times)]  # fmt: skip
+        states = [
+            branch_state(flight, envs, evaluation_seed(TEST_POOL) + i, int(t), config) for i, t in enumerate(times)
+        ]
         branches = stack_states(states)
         own = np.concatenate([s["own_codes"] for s in states if s is not None])
         used = np.bincount(own, minlength=max(num_codes, 1))[:num_codes] > 0
@@ -262,14 +295,17 @@ def draw(config, run: AirCombatConfig, states: list[dict | None], used: np.ndarr
             if state is None:
                 continue
             rows = np.flatnonzero(state["mask"] if chosen is None else chosen)
-            distinct = modes_metrics.distinct_outcomes(state[f"{kind.rstrip('s')}_end"][None], np.isin(
-                np.arange(len(labels)), rows)[None])[0]  # fmt: skip
+            distinct = modes_metrics.distinct_outcomes(
+                state[f"{kind.rstrip('s')}_end"][None], np.isin(np.arange(len(labels)), rows)[None]
+            )[0]
             scored.append((-distinct, index, rows))
         for rank, (negative, index, rows) in enumerate(sorted(scored, key=lambda item: item[:2])[: config.pictures]):
             state = states[index]
             branches = [(labels[r], state["frames"][first + r]) for r in rows]
-            title = (f"{run.name}: {kind} forced at step {state['time']} of test episode {index}, then "
-                     f"{config.steps} {config.policy}d steps: {-negative} different outcomes")  # fmt: skip
+            title = (
+                f"{run.name}: {kind} forced at step {state['time']} of test episode {index}, then "
+                f"{config.steps} {config.policy}d steps: {-negative} different outcomes"
+            )
             stem = out_dir / f"branches_{kind}_{rank}"
             written.append(branch_files.plot_branches(stem.with_suffix(".png"), branches, title=title))
             written.append(branch_files.write_branch_acmi(stem.with_suffix(".acmi"), branches, title=title))

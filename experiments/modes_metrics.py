@@ -77,7 +77,7 @@ def seed_metrics(branches: dict, used_codes: np.ndarray) -> dict:
         "outcome_share_options": distinct_outcomes(branches["option_end"][valid], mask) >= 2,
         "causal_gap_options": pairwise_action_distance(
             branches["option_actions"][valid], branches["option_alive"][valid], mask
-        ),  # fmt: skip
+        ),
     }
     metrics |= {name: nanmean(np.where(two_options, value, np.nan)) for name, value in options.items()}
     floor_chosen = np.ones((int(valid.sum()), 2), bool)
@@ -85,8 +85,9 @@ def seed_metrics(branches: dict, used_codes: np.ndarray) -> dict:
     metrics["resampling_distance"] = nanmean(
         pairwise_action_distance(branches["floor_actions"][valid], branches["floor_alive"][valid], floor_chosen)
     )
-    metrics["sampling_spread"] = nanmean(spread(branches["samples"][valid], np.ones(branches["samples"].shape[:2],
-                                                                                     bool)[valid]))  # fmt: skip
+    metrics["sampling_spread"] = nanmean(
+        spread(branches["samples"][valid], np.ones(branches["samples"].shape[:2], bool)[valid])
+    )
     if "code_actions" not in branches:
         return metrics
     first = branches["code_actions"][valid][:, :, 0]  # (N, M, D): a_c at the branch step

@@ -82,9 +82,14 @@ class OpponentConfig:
 
 
 def check(config: OpponentConfig) -> OpponentConfig:
-    config_layers.check_at_least(1, generations=config.generations, steps_per_generation=config.steps_per_generation,
-                                 num_envs=config.num_envs, test_episodes=config.test_episodes,
-                                 max_steps=config.max_steps)  # fmt: skip
+    config_layers.check_at_least(
+        1,
+        generations=config.generations,
+        steps_per_generation=config.steps_per_generation,
+        num_envs=config.num_envs,
+        test_episodes=config.test_episodes,
+        max_steps=config.max_steps,
+    )
     config_layers.check_at_least(0, replays=config.replays, num_workers=config.num_workers)
     unknown = [name for name in config.scripted if name not in PILOTS]
     if unknown or not config.scripted:
@@ -97,10 +102,15 @@ def seat_scenario(mix: tuple[str, ...], max_steps: int) -> scenarios.ScenarioCon
     """Hard with the learner in the opponent's seat (geometry and weapons swapped) against `mix`."""
     hard = scenarios.HARD_SCRIPTED
     return dataclasses.replace(
-        hard, name="hard-opponent-seat", geometry=dataclasses.replace(hard.geometry, swap_seats=True),
-        ownship_weapons=hard.opponent_weapons, opponent_weapons=hard.ownship_weapons, opponent_policy=None,
-        opponent_mix=mix, max_steps=max_steps,
-    )  # fmt: skip
+        hard,
+        name="hard-opponent-seat",
+        geometry=dataclasses.replace(hard.geometry, swap_seats=True),
+        ownship_weapons=hard.opponent_weapons,
+        opponent_weapons=hard.ownship_weapons,
+        opponent_policy=None,
+        opponent_mix=mix,
+        max_steps=max_steps,
+    )
 
 
 def generation_config(config: OpponentConfig, generation: int) -> AirCombatConfig:
@@ -108,11 +118,21 @@ def generation_config(config: OpponentConfig, generation: int) -> AirCombatConfi
     horizon only: the scenario itself is `seat_scenario`)."""
     fields = {"max_steps": config.max_steps} if config.max_steps is not None else {}
     return preset_config(
-        config.preset, seeds=1, scenario="hard-scripted", algo="hppo", curriculum=False,
-        total_steps=config.steps_per_generation, name=f"gen{generation}", out_dir=str(run_root(config)),
-        resume=config.resume, replays_per_seed=0, num_workers=config.num_workers, seed=config.seed + generation - 1,
-        train={"num_envs": config.num_envs}, **fields,
-    )  # fmt: skip
+        config.preset,
+        seeds=1,
+        scenario="hard-scripted",
+        algo="hppo",
+        curriculum=False,
+        total_steps=config.steps_per_generation,
+        name=f"gen{generation}",
+        out_dir=str(run_root(config)),
+        resume=config.resume,
+        replays_per_seed=0,
+        num_workers=config.num_workers,
+        seed=config.seed + generation - 1,
+        train={"num_envs": config.num_envs},
+        **fields,
+    )
 
 
 def run_root(config: OpponentConfig) -> Path:
@@ -141,9 +161,12 @@ def write_policy(path: Path, arrays: dict[str, np.ndarray], manifest: dict) -> P
     reporting.write_npz(arrays, path)
     with np.load(path) as data:
         shapes = {name: list(data[name].shape) for name in data.files}
-    manifest = manifest | {"sha256": learned_pilot.file_sha256(path), "arrays": shapes,
-                           "parameters": int(sum(int(np.prod(s)) for s in shapes.values())),
-                           "observation": [p.name for p in OBSERVATION]}  # fmt: skip
+    manifest = manifest | {
+        "sha256": learned_pilot.file_sha256(path),
+        "arrays": shapes,
+        "parameters": int(sum(int(np.prod(s)) for s in shapes.values())),
+        "observation": [p.name for p in OBSERVATION],
+    }
     reporting.write_json(manifest, path.with_suffix(".json"))
     return path
 
@@ -152,8 +175,12 @@ def git_commit() -> dict:
     """The commit the code ran at and whether the work tree had changes (None outside a git checkout)."""
     try:
         head = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True,
-                               text=True, check=True).stdout.strip() != ""  # fmt: skip
+        dirty = (
+            subprocess.run(
+                ["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True, text=True, check=True
+            ).stdout.strip()
+            != ""
+        )
     except (OSError, subprocess.CalledProcessError):
         return {"commit": None, "dirty": None}
     return {"commit": head, "dirty": dirty}
@@ -180,13 +207,17 @@ def train_generation(config: OpponentConfig, generation: int, earlier: list[Path
     resolved, best, agent = load_run(run_dir, saved_config(config, generation))
     arrays = export_policy(jax.tree.map(lambda leaf: leaf[0], best), agent.spec)
     manifest = {
-        "generation": generation, "trained_against": [Path(m).name for m in mix],
-        "warm_start": f"gen{generation - 1}" if earlier else None, "env_steps": int(resolved.total_steps),
-        "train_seconds": round(time.perf_counter() - began, 1), "seed": resolved.seed,
+        "generation": generation,
+        "trained_against": [Path(m).name for m in mix],
+        "warm_start": f"gen{generation - 1}" if earlier else None,
+        "env_steps": int(resolved.total_steps),
+        "train_seconds": round(time.perf_counter() - began, 1),
+        "seed": resolved.seed,
         "aircombat_config": config_layers.flat_config(resolved),
-        "validation_success_vs_mix": summary["best_val_success"][0], "best_chunk": summary["best_chunk"][0],
+        "validation_success_vs_mix": summary["best_val_success"][0],
+        "best_chunk": summary["best_chunk"][0],
         "test_success_vs_mix": summary["test"]["success"]["mean"],
-    }  # fmt: skip
+    }
     write_policy(path, arrays, manifest)
     return path, learned_pilot.check_agreement(path)
 
@@ -206,8 +237,11 @@ def wilson(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
 
 def hard_against(opponent: Path | None, max_steps: int) -> scenarios.ScenarioConfig:
     """The real Hard scenario with `opponent`'s policy (None: the scripted pursuer) in the opponent's seat."""
-    base = scenarios.HARD_SCRIPTED if opponent is None else dataclasses.replace(
-        scenarios.HARD, opponent_policy=str(opponent.resolve()))  # fmt: skip
+    base = (
+        scenarios.HARD_SCRIPTED
+        if opponent is None
+        else dataclasses.replace(scenarios.HARD, opponent_policy=str(opponent.resolve()))
+    )
     return dataclasses.replace(base, max_steps=max_steps)
 
 
@@ -225,8 +259,12 @@ def measure(config: OpponentConfig, generations: list[Path], max_steps: int) -> 
             table[opponent][ownship] = tally
         line = "  ".join(f"{o} {t['win_rate']:.2f}" for o, t in table[opponent].items())
         print(f"  {opponent} (opponent seat) win rate against: {line}")
-    return {"test_seeds": [test_seeds[0], test_seeds[-1]], "episodes_per_pairing": config.test_episodes,
-            "max_steps": max_steps, "table": table}  # fmt: skip
+    return {
+        "test_seeds": [test_seeds[0], test_seeds[-1]],
+        "episodes_per_pairing": config.test_episodes,
+        "max_steps": max_steps,
+        "table": table,
+    }
 
 
 def strength_table(strength: dict) -> str:
@@ -240,8 +278,10 @@ def strength_table(strength: dict) -> str:
         for ownship in ownships:
             t = row[ownship]
             low, high = t["win_rate_ci95"]
-            cells.append(f"{t['win_rate']:.2f} [{low:.2f}, {high:.2f}] ({t['wins_by_kill']}/{t['wins_by_crash']}/"
-                         f"{t['losses']}/{t['draws']})")  # fmt: skip
+            cells.append(
+                f"{t['win_rate']:.2f} [{low:.2f}, {high:.2f}] ({t['wins_by_kill']}/{t['wins_by_crash']}/"
+                f"{t['losses']}/{t['draws']})"
+            )
         lines.append(f"| {opponent_name} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -297,16 +337,36 @@ def run(config: OpponentConfig, argv: list[str] | None = None) -> dict:
     replays = write_replays(config, generations[-1], max_steps, root / "replays")
     command = "python -m experiments.opponent" + "".join(f" {arg}" for arg in (sys.argv[1:] if argv is None else argv))
     final = {
-        "name": "learned pursuer", "command": command, "config": dataclasses.asdict(config),
-        **git_commit(), "algo": "hppo", "seat": "Hard's opponent seat (Geometry.swap_seats)",
-        "controls": "raw stick: a_c through env.controls_from_action, as the ownship", "policy": "sampled",
-        "generations": [{k: m[k] for k in ("generation", "trained_against", "warm_start", "env_steps", "train_seconds",
-                                           "seed", "validation_success_vs_mix", "test_success_vs_mix")}
-                        for m in manifests],  # fmt: skip
-        "budget_env_steps": int(sum(m["env_steps"] for m in manifests)), "strength": strength, "replays": replays,
+        "name": "learned pursuer",
+        "command": command,
+        "config": dataclasses.asdict(config),
+        **git_commit(),
+        "algo": "hppo",
+        "seat": "Hard's opponent seat (Geometry.swap_seats)",
+        "controls": "raw stick: a_c through env.controls_from_action, as the ownship",
+        "policy": "sampled",
+        "generations": [
+            {
+                k: m[k]
+                for k in (
+                    "generation",
+                    "trained_against",
+                    "warm_start",
+                    "env_steps",
+                    "train_seconds",
+                    "seed",
+                    "validation_success_vs_mix",
+                    "test_success_vs_mix",
+                )
+            }
+            for m in manifests
+        ],
+        "budget_env_steps": int(sum(m["env_steps"] for m in manifests)),
+        "strength": strength,
+        "replays": replays,
         "aircombat_config_last": manifests[-1]["aircombat_config"],
         "total_seconds": round(time.perf_counter() - began, 1),
-    }  # fmt: skip
+    }
     copy_policy(generations[-1], root / "learned_pursuer.npz", final)
     if config.ship:
         print(f"shipped: {copy_policy(generations[-1], SHIPPED, final)}")

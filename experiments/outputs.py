@@ -90,8 +90,9 @@ def write_final_metrics(run_dir: Path, config, summaries: list[dict], leading: t
     return reporting.across_seeds(final, random_seed=config.seed)
 
 
-def write_summary(run_dir: Path, config, progress: Progress, statistics: dict, began: float, split: str,
-                  **fields) -> dict:  # fmt: skip
+def write_summary(
+    run_dir: Path, config, progress: Progress, statistics: dict, began: float, split: str, **fields
+) -> dict:
     """summary.json (the run, `fields`, the best checkpoints and the test statistics); prints the table."""
     seconds = time.perf_counter() - began
     summary = {

@@ -98,8 +98,14 @@ def across_seeds(scores: dict[str, np.ndarray], random_seed: int = 0) -> dict[st
                 statistics[name] = {**across_seeds({name: defined}, random_seed)[name], "per_seed": values.tolist()}
             else:
                 nan = float("nan")
-                statistics[name] = {"mean": nan, "std": nan, "iqm": nan, "ci_low": nan, "ci_high": nan,
-                                    "per_seed": values.tolist()}  # fmt: skip
+                statistics[name] = {
+                    "mean": nan,
+                    "std": nan,
+                    "iqm": nan,
+                    "ci_low": nan,
+                    "ci_high": nan,
+                    "per_seed": values.tolist(),
+                }
             statistics[name]["seeds"] = int(defined.size)
         return {name: statistics[name] for name in names}
     iqm = _column_iqm(matrix)

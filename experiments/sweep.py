@@ -108,11 +108,14 @@ def run(sweep: SweepConfig, run_cell: Callable[[Cell], dict] = run_cell) -> dict
 
         began = time.perf_counter()
         print(f"{len(todo)} cells as Ray tasks on {sweep.ray_address}")
-        sweep_ray.run_cells(todo, sweep.ray_address, lambda cell, error: done(cell, error, began),
-                            sweep.cell_cpus, sweep.cell_gpus)  # fmt: skip
+        sweep_ray.run_cells(
+            todo, sweep.ray_address, lambda cell, error: done(cell, error, began), sweep.cell_cpus, sweep.cell_gpus
+        )
     for cell in todo if sweep.ray_address is None else []:
-        print(f"[{the_plan.cells.index(cell) + 1}/{len(the_plan.cells)}] {cell.id}: "
-              + " ".join(sweep_plan.cell_state(cell)).rstrip())  # fmt: skip
+        print(
+            f"[{the_plan.cells.index(cell) + 1}/{len(the_plan.cells)}] {cell.id}: "
+            + " ".join(sweep_plan.cell_state(cell)).rstrip()
+        )
         began = time.perf_counter()
         done(cell, attempt(cell, run_cell), began)
     states = write_state(the_plan)
@@ -142,17 +145,30 @@ def record(cell: Cell, error: BaseException | None, seconds: float) -> None:
     cell.run_dir.mkdir(parents=True, exist_ok=True)
     message = f"{type(error).__name__}: {error}".strip()
     trace = getattr(error, "traceback_text", None) or "".join(traceback.format_exception(error))
-    reporting.write_json({"cell": cell.id, "error": message.splitlines()[0][:300], "message": message,
-                          "traceback": trace[-8000:], "seconds": seconds, "time": time.time()}, failure)  # fmt: skip
+    reporting.write_json(
+        {
+            "cell": cell.id,
+            "error": message.splitlines()[0][:300],
+            "message": message,
+            "traceback": trace[-8000:],
+            "seconds": seconds,
+            "time": time.time(),
+        },
+        failure,
+    )
     print(f"{cell.id}: failed ({message.splitlines()[0][:200]}); see {failure}; going on")
 
 
 def write_state(the_plan: Plan) -> dict[str, str]:
     """sweep.json: every cell's state and detail, atomically; returns {cell id: state}."""
     cells = {cell.id: sweep_plan.cell_state(cell) for cell in the_plan.cells}
-    reporting.write_json({"name": the_plan.name, "cells": {key: {"state": state, "detail": detail}
-                                                           for key, (state, detail) in cells.items()}},
-                         the_plan.directory / "sweep.json")  # fmt: skip
+    reporting.write_json(
+        {
+            "name": the_plan.name,
+            "cells": {key: {"state": state, "detail": detail} for key, (state, detail) in cells.items()},
+        },
+        the_plan.directory / "sweep.json",
+    )
     return {key: state for key, (state, _) in cells.items()}
 
 

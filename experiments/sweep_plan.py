@@ -45,9 +45,11 @@ SUITES: dict[str, dict] = {
 }
 # a few minutes on a laptop: checks a machine or a cluster end to end (the tests' and the Ray overhead benchmark's)
 SUITES["smoke"] = {
-    "preset": "tiny", "seeds": 1, "set": {"eval_episodes": 4},
+    "preset": "tiny",
+    "seeds": 1,
+    "set": {"eval_episodes": 4},
     "cells": [{"domain": "maze", "scenario": ["easy", "medium"], "algo": ["hppo", "tart-no-rep"]}],
-}  # fmt: skip
+}
 GRID_KEYS = {"name", "preset", "seeds", "total_steps", "set", "cells"}
 CELL_KEYS = {"domain", "scenario", "algo", "set"}
 
@@ -154,8 +156,9 @@ def expand(grid: dict, where: str, flags: dict, only: dict[str, tuple[str, ...]]
         missing = sorted({"domain", "scenario", "algo"} - set(spec))
         if unknown or missing:
             raise ConfigError(f"{here}: " + (f"unknown key(s) {unknown}" if unknown else f"missing {missing}"))
-        for domain, scenario, algo in itertools.product(*(_as_list(spec[k], f"{here}.{k}")
-                                                          for k in ("domain", "scenario", "algo"))):  # fmt: skip
+        for domain, scenario, algo in itertools.product(
+            *(_as_list(spec[k], f"{here}.{k}") for k in ("domain", "scenario", "algo"))
+        ):
             if domain not in DOMAINS:
                 raise ConfigError(f"{here}.domain must be one of {sorted(DOMAINS)}, got {domain!r}")
             names = zip((domain, scenario, algo), only.values(), strict=True)
@@ -182,8 +185,7 @@ def build_cell(domain: str, scenario: str, algo: str, given: dict, directory: Pa
     return Cell(domain, scenario, algo, config)
 
 
-def make_plan(grid: dict, where: str, name: str, out_dir: str, flags: dict,
-              only: dict[str, tuple[str, ...]]) -> Plan:  # fmt: skip
+def make_plan(grid: dict, where: str, name: str, out_dir: str, flags: dict, only: dict[str, tuple[str, ...]]) -> Plan:
     """Every cell of `grid` built and checked (ConfigError naming the grid, the cell and the field)."""
     config_layers.check_name(name)
     directory = Path(out_dir) / name
@@ -236,8 +238,12 @@ def format_plan(plan: Plan) -> str:
         steps, hours = estimate(cell)
         todo = state != "finished"
         total_steps, total_hours = total_steps + steps * todo, total_hours + hours * todo
-        lines.append(f"{cell.id:<28} {state:<9} {cell.config.seeds:>5} {steps // cell.config.seeds:>11,} "
-                     f"{steps:>12,} {hours:>7.2f}  {detail}")  # fmt: skip
-    lines.append(f"left to run: {total_steps:,.0f} env steps, ~{total_hours:.1f} h at the 2-core machine's rates "
-                 "(experiments.sweep_plan.RATES; a GPU or more cores run faster)")  # fmt: skip
+        lines.append(
+            f"{cell.id:<28} {state:<9} {cell.config.seeds:>5} {steps // cell.config.seeds:>11,} "
+            f"{steps:>12,} {hours:>7.2f}  {detail}"
+        )
+    lines.append(
+        f"left to run: {total_steps:,.0f} env steps, ~{total_hours:.1f} h at the 2-core machine's rates "
+        "(experiments.sweep_plan.RATES; a GPU or more cores run faster)"
+    )
     return "\n".join(lines)

@@ -20,8 +20,11 @@ from experiments.sweep_plan import Cell
 
 # per cell, by preset: the maze's CPU presets spread seeds over the host devices of the cores they get; the
 # paper preset wants an accelerator (and a few cores for the host loop and the air-combat pool)
-CELL_RESOURCES = {"tiny": {"num_cpus": 1, "num_gpus": 0}, "default": {"num_cpus": 2, "num_gpus": 0},
-                  "paper": {"num_cpus": 4, "num_gpus": 1}}  # fmt: skip
+CELL_RESOURCES = {
+    "tiny": {"num_cpus": 1, "num_gpus": 0},
+    "default": {"num_cpus": 2, "num_gpus": 0},
+    "paper": {"num_cpus": 4, "num_gpus": 1},
+}
 
 
 def cell_resources(cell: Cell, num_cpus: float | None = None, num_gpus: float | None = None) -> dict:
@@ -48,8 +51,13 @@ def connect(address: str) -> None:
         ray.init(address=None if address == "local" else address, log_to_driver=True)
 
 
-def run_cells(cells: list[Cell], address: str, on_done: Callable[[Cell, BaseException | None], None],
-              num_cpus: float | None = None, num_gpus: float | None = None) -> None:  # fmt: skip
+def run_cells(
+    cells: list[Cell],
+    address: str,
+    on_done: Callable[[Cell, BaseException | None], None],
+    num_cpus: float | None = None,
+    num_gpus: float | None = None,
+) -> None:
     """Submit every cell as a task and call on_done(cell, error or None) as each ends, in the order they end.
     A task is retried once if its worker dies (it resumes from the cell's checkpoint); an exception of the
     experiment is not retried. Ctrl-C cancels the tasks still running."""

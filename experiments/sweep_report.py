@@ -29,25 +29,71 @@ PROFILE_REPS = 1000  # bootstrap resamples of the probability of improvement and
 # Paper Table I (success rate, %, mean +- std over 5 seeds), tart.tex: domain -> scenario -> algo -> (mean, std)
 PAPER = {
     "maze": {
-        "easy": {"tart": (97.2, 1.3), "paddpg": (88.2, 6.9), "pdqn": (85.8, 6.1), "hppo": (87.2, 4.6),
-                 "hyar": (94.5, 3.2), "tart-no-nce": (92.8, 3.3), "tart-no-vq": (95.4, 1.9)},
-        "medium": {"tart": (90.8, 4.2), "paddpg": (74.2, 6.1), "pdqn": (68.8, 6.2), "hppo": (74.6, 9.0),
-                   "hyar": (80.6, 8.5), "tart-no-nce": (89.0, 3.5), "tart-no-vq": (88.2, 5.3)},
-        "hard": {"tart": (72.8, 9.9), "paddpg": (38.8, 10.5), "pdqn": (38.4, 13.5), "hppo": (46.2, 6.7),
-                 "hyar": (60.4, 9.1), "tart-no-nce": (69.2, 5.7), "tart-no-vq": (67.0, 3.2)},
+        "easy": {
+            "tart": (97.2, 1.3),
+            "paddpg": (88.2, 6.9),
+            "pdqn": (85.8, 6.1),
+            "hppo": (87.2, 4.6),
+            "hyar": (94.5, 3.2),
+            "tart-no-nce": (92.8, 3.3),
+            "tart-no-vq": (95.4, 1.9),
+        },
+        "medium": {
+            "tart": (90.8, 4.2),
+            "paddpg": (74.2, 6.1),
+            "pdqn": (68.8, 6.2),
+            "hppo": (74.6, 9.0),
+            "hyar": (80.6, 8.5),
+            "tart-no-nce": (89.0, 3.5),
+            "tart-no-vq": (88.2, 5.3),
+        },
+        "hard": {
+            "tart": (72.8, 9.9),
+            "paddpg": (38.8, 10.5),
+            "pdqn": (38.4, 13.5),
+            "hppo": (46.2, 6.7),
+            "hyar": (60.4, 9.1),
+            "tart-no-nce": (69.2, 5.7),
+            "tart-no-vq": (67.0, 3.2),
+        },
     },
     "aircombat": {
-        "easy": {"tart": (94.8, 3.1), "paddpg": (79.6, 5.6), "pdqn": (81.2, 5.9), "hppo": (87.8, 4.6),
-                 "hyar": (86.6, 4.8), "tart-no-nce": (92.4, 5.1), "tart-no-vq": (91.8, 2.2)},
-        "medium": {"tart": (90.8, 4.2), "paddpg": (68.6, 5.9), "pdqn": (74.2, 4.3), "hppo": (76.2, 4.5),
-                   "hyar": (77.6, 6.3), "tart-no-nce": (87.0, 6.2), "tart-no-vq": (89.8, 2.6)},
-        "hard": {"tart": (76.8, 5.0), "paddpg": (61.8, 7.8), "pdqn": (57.2, 7.4), "hppo": (65.4, 3.0),
-                 "hyar": (64.4, 7.2), "tart-no-nce": (73.6, 6.2), "tart-no-vq": (70.8, 2.1)},
+        "easy": {
+            "tart": (94.8, 3.1),
+            "paddpg": (79.6, 5.6),
+            "pdqn": (81.2, 5.9),
+            "hppo": (87.8, 4.6),
+            "hyar": (86.6, 4.8),
+            "tart-no-nce": (92.4, 5.1),
+            "tart-no-vq": (91.8, 2.2),
+        },
+        "medium": {
+            "tart": (90.8, 4.2),
+            "paddpg": (68.6, 5.9),
+            "pdqn": (74.2, 4.3),
+            "hppo": (76.2, 4.5),
+            "hyar": (77.6, 6.3),
+            "tart-no-nce": (87.0, 6.2),
+            "tart-no-vq": (89.8, 2.6),
+        },
+        "hard": {
+            "tart": (76.8, 5.0),
+            "paddpg": (61.8, 7.8),
+            "pdqn": (57.2, 7.4),
+            "hppo": (65.4, 3.0),
+            "hyar": (64.4, 7.2),
+            "tart-no-nce": (73.6, 6.2),
+            "tart-no-vq": (70.8, 2.1),
+        },
     },
-}  # fmt: skip
+}
 FIG4_METRICS = {"maze": ("time_to_goal", "coverage"), "aircombat": ("tte", "spe")}
-LABELS = {"time_to_goal": "time to goal (steps)", "coverage": "occupancy coverage",
-          "tte": "time to engagement (s)", "spe": "shots per engagement"}  # fmt: skip
+LABELS = {
+    "time_to_goal": "time to goal (steps)",
+    "coverage": "occupancy coverage",
+    "tte": "time to engagement (s)",
+    "spe": "shots per engagement",
+}
 
 
 def collect(plan: sweep_plan.Plan) -> dict[str, dict]:
@@ -61,10 +107,16 @@ def collect(plan: sweep_plan.Plan) -> dict[str, dict]:
         summary = json.loads((run_dir / "summary.json").read_text())
         with np.load(run_dir / "eval.npz") as evals:
             curve = {"env_steps": evals["env_steps"].tolist(), "success": evals["success"].tolist()}
-        results[cell.id] = {"domain": cell.domain, "scenario": cell.scenario, "algo": cell.algo,
-                            "seeds": summary["seeds"], "env_steps_per_seed": summary["env_steps_per_seed"],
-                            "wall_seconds": summary["wall_seconds"], "test": summary["test"],
-                            "curve": curve}  # fmt: skip
+        results[cell.id] = {
+            "domain": cell.domain,
+            "scenario": cell.scenario,
+            "algo": cell.algo,
+            "seeds": summary["seeds"],
+            "env_steps_per_seed": summary["env_steps_per_seed"],
+            "wall_seconds": summary["wall_seconds"],
+            "test": summary["test"],
+            "curve": curve,
+        }
     return results
 
 
@@ -86,15 +138,21 @@ def table_one(results: dict[str, dict], domain: str, cells: list) -> tuple[list[
     header = "| algorithm | " + " | ".join(f"{s}: ours | {s}: paper (ours - paper)" for s in scenarios) + " |"
     lines = [header, "|" + "---|" * (1 + 2 * len(scenarios))]
     for scenario in scenarios:
-        stats = {a: results[f"{domain}-{scenario}-{a}"]["test"]["success"] for a in algos
-                 if f"{domain}-{scenario}-{a}" in results}  # fmt: skip
+        stats = {
+            a: results[f"{domain}-{scenario}-{a}"]["test"]["success"]
+            for a in algos
+            if f"{domain}-{scenario}-{a}" in results
+        }
         numbers[scenario] = {"best": best_by_interval(stats), "algos": {}}
         for algo, stat in stats.items():
             paper = PAPER.get(domain, {}).get(scenario, {}).get(algo)
             numbers[scenario]["algos"][algo] = {
-                **{k: stat[k] for k in ("mean", "std", "iqm", "ci_low", "ci_high")}, "seeds": len(stat["per_seed"]),
-                "paper_mean": paper[0] / 100 if paper else None, "paper_std": paper[1] / 100 if paper else None,
-                "difference": stat["mean"] - paper[0] / 100 if paper else None}  # fmt: skip
+                **{k: stat[k] for k in ("mean", "std", "iqm", "ci_low", "ci_high")},
+                "seeds": len(stat["per_seed"]),
+                "paper_mean": paper[0] / 100 if paper else None,
+                "paper_std": paper[1] / 100 if paper else None,
+                "difference": stat["mean"] - paper[0] / 100 if paper else None,
+            }
     for algo in algos:
         row = [algo]
         for scenario in scenarios:
@@ -103,10 +161,14 @@ def table_one(results: dict[str, dict], domain: str, cells: list) -> tuple[list[
                 row += ["not finished", _paper_text(None, domain, scenario, algo)]
                 continue
             interval = f"[{100 * entry['ci_low']:.1f}, {100 * entry['ci_high']:.1f}]"
-            text = (f"{100 * entry['mean']:.1f} ± {100 * entry['std']:.1f} (IQM {100 * entry['iqm']:.1f} "
-                    f"{interval}, {entry['seeds']} seeds)")  # fmt: skip
-            row += [f"**{text}**" if numbers[scenario]["best"] == algo else text,
-                    _paper_text(entry, domain, scenario, algo)]  # fmt: skip
+            text = (
+                f"{100 * entry['mean']:.1f} ± {100 * entry['std']:.1f} (IQM {100 * entry['iqm']:.1f} "
+                f"{interval}, {entry['seeds']} seeds)"
+            )
+            row += [
+                f"**{text}**" if numbers[scenario]["best"] == algo else text,
+                _paper_text(entry, domain, scenario, algo),
+            ]
         lines.append("| " + " | ".join(row) + " |")
     return lines, numbers
 
@@ -126,8 +188,10 @@ def rliable_comparisons(results: dict[str, dict], domain: str, cells: list, dire
     algos = list(dict.fromkeys(c.algo for c in cells if c.domain == domain))
 
     def scores(algo):  # (runs, scenarios), or None when some scenario is missing or has too few seeds
-        columns = [results.get(f"{domain}-{s}-{algo}", {}).get("test", {}).get("success", {}).get("per_seed")
-                   for s in scenarios]  # fmt: skip
+        columns = [
+            results.get(f"{domain}-{s}-{algo}", {}).get("test", {}).get("success", {}).get("per_seed")
+            for s in scenarios
+        ]
         if any(c is None or len(c) < MIN_RUNS for c in columns) or len({len(c) for c in columns}) != 1:
             return None
         return np.array(columns, np.float64).T
@@ -143,16 +207,27 @@ def rliable_comparisons(results: dict[str, dict], domain: str, cells: list, dire
     with warnings.catch_warnings():  # arch's notice that RandomState is deprecated
         warnings.simplefilter("ignore", FutureWarning)
         point, interval = rly.get_interval_estimates(
-            pairs, lambda x, y: np.array([metrics.probability_of_improvement(x, y)]), reps=PROFILE_REPS,
-            random_state=np.random.RandomState(0))  # fmt: skip
+            pairs,
+            lambda x, y: np.array([metrics.probability_of_improvement(x, y)]),
+            reps=PROFILE_REPS,
+            random_state=np.random.RandomState(0),
+        )
         taus = np.linspace(0.0, 1.0, 41)
         profiles, profile_cis = rly.create_performance_profile(matrices, taus, reps=PROFILE_REPS)
     picture = plot_profiles(taus, profiles, profile_cis, directory / f"profiles_{domain}.png", domain)
-    improvement = {pair.split(",")[1]: {"probability": float(np.squeeze(point[pair])),
-                                        "ci_low": float(interval[pair][0].squeeze()),
-                                        "ci_high": float(interval[pair][1].squeeze())} for pair in pairs}  # fmt: skip
-    return {"probability_of_improvement": improvement, "profiles": picture.name,
-            "runs": {algo: int(m.shape[0]) for algo, m in matrices.items()}}  # fmt: skip
+    improvement = {
+        pair.split(",")[1]: {
+            "probability": float(np.squeeze(point[pair])),
+            "ci_low": float(interval[pair][0].squeeze()),
+            "ci_high": float(interval[pair][1].squeeze()),
+        }
+        for pair in pairs
+    }
+    return {
+        "probability_of_improvement": improvement,
+        "profiles": picture.name,
+        "runs": {algo: int(m.shape[0]) for algo, m in matrices.items()},
+    }
 
 
 def _pyplot():
@@ -176,8 +251,11 @@ def plot_profiles(taus, profiles: dict, cis: dict, path: Path, domain: str) -> P
     for algo, profile in profiles.items():
         (line,) = ax.plot(taus, profile, label=algo)
         ax.fill_between(taus, cis[algo][0], cis[algo][1], color=line.get_color(), alpha=0.15)
-    ax.set(xlabel="test success threshold tau", ylabel="fraction of runs with success > tau",
-           title=f"{domain}: performance profiles (all scenarios, 95 % CI)")  # fmt: skip
+    ax.set(
+        xlabel="test success threshold tau",
+        ylabel="fraction of runs with success > tau",
+        title=f"{domain}: performance profiles (all scenarios, 95 % CI)",
+    )
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
     return _save(figure, path)
@@ -218,8 +296,12 @@ def plot_curves(results: dict[str, dict], domain: str, scenario: str, path: Path
         steps, success = np.asarray(run["curve"]["env_steps"]), np.asarray(run["curve"]["success"])
         (line,) = ax.plot(steps, success.mean(axis=0), marker="o", markersize=2, label=f"{algo} ({len(success)} seeds)")
         ax.fill_between(steps, success.min(axis=0), success.max(axis=0), color=line.get_color(), alpha=0.15)
-    ax.set(xlabel="env steps per seed", ylabel="validation success", ylim=(-0.02, 1.02),
-           title=f"{domain} {scenario}: validation success (mean over seeds, range shaded)")  # fmt: skip
+    ax.set(
+        xlabel="env steps per seed",
+        ylabel="validation success",
+        ylim=(-0.02, 1.02),
+        title=f"{domain} {scenario}: validation success (mean over seeds, range shaded)",
+    )
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
     return _save(figure, path)
@@ -230,11 +312,15 @@ def write_report(plan: sweep_plan.Plan) -> dict:
     results = collect(plan)
     directory = plan.directory
     states = {cell.id: sweep_plan.cell_state(cell) for cell in plan.cells}
-    lines = [f"# Sweep `{plan.name}`", "",
-             f"{len(results)} of {len(plan.cells)} cells finished. Success is the test success of each seed's best "
-             "validation checkpoint (percent: mean ± std over seeds; IQM with its 95 % stratified bootstrap CI). "
-             "Bold: the best IQM of a column whose interval lies above every other algorithm's. The paper's numbers "
-             "(Table I, 5 seeds, its own budget) and our difference beside ours.", ""]  # fmt: skip
+    lines = [
+        f"# Sweep `{plan.name}`",
+        "",
+        f"{len(results)} of {len(plan.cells)} cells finished. Success is the test success of each seed's best "
+        "validation checkpoint (percent: mean ± std over seeds; IQM with its 95 % stratified bootstrap CI). "
+        "Bold: the best IQM of a column whose interval lies above every other algorithm's. The paper's numbers "
+        "(Table I, 5 seeds, its own budget) and our difference beside ours.",
+        "",
+    ]
     report = {"name": plan.name, "cells": {}, "table1": {}, "fig4": {}, "curves": {}, "rliable": {}}
     for key, (state, detail) in states.items():
         entry = {"state": state, "detail": detail}
@@ -268,8 +354,12 @@ def write_report(plan: sweep_plan.Plan) -> dict:
 def rliable_lines(domain: str, comparison: dict) -> list[str]:
     if "skipped" in comparison:
         return [f"rliable ({domain}): not computed, {comparison['skipped']}.", ""]
-    lines = [f"### {domain}: probability that TART improves on each method (rliable, 95 % CI)", "",
-             "| method | P(TART > method) | 95 % CI |", "|---|---|---|"]  # fmt: skip
+    lines = [
+        f"### {domain}: probability that TART improves on each method (rliable, 95 % CI)",
+        "",
+        "| method | P(TART > method) | 95 % CI |",
+        "|---|---|---|",
+    ]
     for algo, p in comparison["probability_of_improvement"].items():
         lines.append(f"| {algo} | {p['probability']:.2f} | [{p['ci_low']:.2f}, {p['ci_high']:.2f}] |")
     return [*lines, "", f"![performance profiles, {domain}]({comparison['profiles']})", ""]

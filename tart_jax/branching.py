@@ -52,8 +52,9 @@ def make_policy_step(config: TrainConfig, env, env_params, deterministic: bool):
         split = jax.vmap(jax.random.split)(keys)
         act_keys, env_keys = split[:, 0], split[:, 1]
         z_past, torso_state = point.memory
-        decision = act_each(agent, params, point.obs, z_past, torso_state, point.episode_start, act_keys,
-                            deterministic, intervention)  # fmt: skip
+        decision = act_each(
+            agent, params, point.obs, z_past, torso_state, point.episode_start, act_keys, deterministic, intervention
+        )
         action = (decision["option"], decision["continuous"])
         obs, env_state, reward, terminated, truncated, _ = step_env(env_keys, point.env_state, action, env_params)
         done = terminated | truncated
@@ -61,27 +62,53 @@ def make_policy_step(config: TrainConfig, env, env_params, deterministic: bool):
         # a finished episode's frame stays frozen: later steps of its branch are not part of it
         frozen = evaluate.where_rows(point.alive, env_state, point.env_state)
         carry = BranchPoint(
-            obs=obs, env_state=frozen, memory=(decision["z_window"][:, 1:], decision["torso_state"]),
-            episode_start=jnp.zeros_like(point.episode_start), stream=point.stream, time=point.time + 1, alive=alive,
-        )  # fmt: skip
+            obs=obs,
+            env_state=frozen,
+            memory=(decision["z_window"][:, 1:], decision["torso_state"]),
+            episode_start=jnp.zeros_like(point.episode_start),
+            stream=point.stream,
+            time=point.time + 1,
+            alive=alive,
+        )
         outputs = {
-            "option": decision["option"], "continuous": decision["continuous"], "code_index": decision["code_index"],
-            "done": done & point.alive, "reward": jnp.where(point.alive, reward, 0.0),
-        }  # fmt: skip
+            "option": decision["option"],
+            "continuous": decision["continuous"],
+            "code_index": decision["code_index"],
+            "done": done & point.alive,
+            "reward": jnp.where(point.alive, reward, 0.0),
+        }
         return carry, outputs
 
     return step
 
 
-def act_each(agent, params, obs, z_past, torso_state, episode_start, keys, deterministic: bool,
-             intervention: tart.Intervention | None = None) -> dict:  # fmt: skip
+def act_each(
+    agent,
+    params,
+    obs,
+    z_past,
+    torso_state,
+    episode_start,
+    keys,
+    deterministic: bool,
+    intervention: tart.Intervention | None = None,
+) -> dict:
     """`tart.act` of B envs, each with its own key (keys (B,)): an env's draws do not depend on the batch it is
     computed in, so branches that share a key stream draw the same numbers whatever else is batched with them."""
 
     def one(obs, z_past, torso_state, episode_start, key, forced):
         batch = lambda x: None if x is None else jax.tree.map(lambda leaf: leaf[None], x)  # noqa: E731
-        decision = tart.act(agent, params, batch(obs), z_past[None], torso_state[None], episode_start[None], key,
-                            deterministic, batch(forced))  # fmt: skip
+        decision = tart.act(
+            agent,
+            params,
+            batch(obs),
+            z_past[None],
+            torso_state[None],
+            episode_start[None],
+            key,
+            deterministic,
+            batch(forced),
+        )
         return jax.tree.map(lambda leaf: leaf[0], decision)
 
     return jax.vmap(one)(obs, z_past, torso_state, episode_start, keys, intervention)
@@ -106,8 +133,15 @@ def make_collect(config: TrainConfig, env, env_params, num_envs: int, max_time: 
     def collect(params, reset_keys, streams, branch_times):
         obs, env_state = reset(reset_keys, env_params)
         z_past, torso_state = evaluate.tart_memory(config, num_envs)
-        start = BranchPoint(obs, env_state, (z_past, torso_state), jnp.ones(num_envs, bool), streams,
-                            jnp.zeros(num_envs, jnp.int32), jnp.ones(num_envs, bool))  # fmt: skip
+        start = BranchPoint(
+            obs,
+            env_state,
+            (z_past, torso_state),
+            jnp.ones(num_envs, bool),
+            streams,
+            jnp.zeros(num_envs, jnp.int32),
+            jnp.ones(num_envs, bool),
+        )
 
         def body(point, _):
             advanced, _ = step(params, point, None)

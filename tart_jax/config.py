@@ -114,10 +114,22 @@ class TrainConfig:
             if isinstance(value, float) and not math.isfinite(value):
                 raise ValueError(f"{field.name} must be finite, got {value}")
         positive = (
-            "num_envs", "rollout_steps", "updates_per_chunk", "num_epochs", "num_minibatches", "channels",
-            "state_dim", "hidden", "gru_hidden", "gru_chunk_len", "history_len", "action_embed_dim", "code_dim",
-            "num_codes", "nce_envs",
-        )  # fmt: skip
+            "num_envs",
+            "rollout_steps",
+            "updates_per_chunk",
+            "num_epochs",
+            "num_minibatches",
+            "channels",
+            "state_dim",
+            "hidden",
+            "gru_hidden",
+            "gru_chunk_len",
+            "history_len",
+            "action_embed_dim",
+            "code_dim",
+            "num_codes",
+            "nce_envs",
+        )
         for name in positive:
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
@@ -167,11 +179,14 @@ _ALGORITHM_SWITCHES = {
     "tart-no-nce": {"use_nce": False},
     "tart-no-vq": {"use_vq": False},
     "hppo": {
-        "use_representation": False, "use_nce": False, "use_vq": False, "condition_on_option": False,
+        "use_representation": False,
+        "use_nce": False,
+        "use_vq": False,
+        "condition_on_option": False,
         "warmup_updates": 0,
     },
     "tart-no-rep": {"use_representation": False, "use_nce": False, "use_vq": False, "warmup_updates": 0},
-}  # fmt: skip
+}
 
 
 def configured(cls, values_by_algo: dict, algo: str, overrides: dict, kind: str = "algo"):

@@ -144,8 +144,13 @@ class TanhNormal:
         return self.squash(self.mean)
 
 
-def tanh_normal(mean: jax.Array, log_std: jax.Array, min_log_std: float = -5.0, max_log_std: float = 2.0,
-                bounds: tuple[tuple[float, ...], tuple[float, ...]] | None = None) -> TanhNormal:  # fmt: skip
+def tanh_normal(
+    mean: jax.Array,
+    log_std: jax.Array,
+    min_log_std: float = -5.0,
+    max_log_std: float = 2.0,
+    bounds: tuple[tuple[float, ...], tuple[float, ...]] | None = None,
+) -> TanhNormal:
     """A `TanhNormal` from network outputs mean (..., D) and log_std (..., D), log_std clipped to the range.
 
     bounds = (low, high), D floats each: a lands in [low, high] (None, or exactly [-1, 1]^D: the plain tanh)."""

@@ -21,8 +21,9 @@ from tart_jax import ppo, tart
 from tart_jax.config import TrainConfig
 
 
-def make_evaluate(config: TrainConfig, env, env_params, num_envs: int, deterministic: bool = True,
-                  record_paths: bool = False):  # fmt: skip
+def make_evaluate(
+    config: TrainConfig, env, env_params, num_envs: int, deterministic: bool = True, record_paths: bool = False
+):
     """evaluate(params, key) -> {"episode": {metric: (num_envs,)}, "code_counts": (M,), "option_counts": (A,),
     "visits": (L, H, W) int32 (maze only), "paths" (with record_paths)}; see `make_policy_evaluate`."""
     policy, carry = tart_policy(config, env, num_envs, deterministic)
@@ -50,8 +51,9 @@ def tart_memory(config: TrainConfig, num_envs: int):
     return z_past, tart.initial_torso_state(config, num_envs)
 
 
-def make_policy_evaluate(policy, policy_carry, env, env_params, num_envs: int, num_codes: int = 0,
-                         record_paths: bool = False):  # fmt: skip
+def make_policy_evaluate(
+    policy, policy_carry, env, env_params, num_envs: int, num_codes: int = 0, record_paths: bool = False
+):
     """The evaluation protocol for any policy: evaluate(params, key) -> the dict of `make_evaluate`.
 
     policy(params, obs (B, ...), carry, episode_start (B,) bool, key) -> (option (B,), a_c (B, C),
@@ -73,10 +75,12 @@ def make_policy_evaluate(policy, policy_carry, env, env_params, num_envs: int, n
         reset_key, key = jax.random.split(key)
         obs, env_state = reset(jax.random.split(reset_key, num_envs), env_params)
         _, _, _, _, _, info_shape = jax.eval_shape(
-            step, jax.random.split(key, num_envs), env_state, (jnp.zeros(num_envs, jnp.int32),
-                                                               jnp.zeros((num_envs, spec_of(env).continuous_dim))),
+            step,
+            jax.random.split(key, num_envs),
+            env_state,
+            (jnp.zeros(num_envs, jnp.int32), jnp.zeros((num_envs, spec_of(env).continuous_dim))),
             env_params,
-        )  # fmt: skip
+        )
         metric_names = [name for name, leaf in info_shape.items() if name != "final_obs" and leaf.shape == (num_envs,)]
         has_cells = hasattr(env_state, "agent_pos") and hasattr(env_state, "layout")
 
@@ -101,11 +105,13 @@ def make_policy_evaluate(policy, policy_carry, env, env_params, num_envs: int, n
                 # without the auto-reset, so the terminal cells stay in the state; step_env gets the key env.step
                 # would pass it, so every recorded metric equals the unrecorded evaluation's
                 step_keys = jax.vmap(lambda k: jax.random.split(k)[0])(env_keys)
-                obs, env_state, _, terminated, truncated, info = step_env(step_keys, env_state, (option, continuous),
-                                                                          env_params)  # fmt: skip
+                obs, env_state, _, terminated, truncated, info = step_env(
+                    step_keys, env_state, (option, continuous), env_params
+                )
             else:
-                obs, env_state, _, terminated, truncated, info = step(env_keys, env_state, (option, continuous),
-                                                                      env_params)  # fmt: skip
+                obs, env_state, _, terminated, truncated, info = step(
+                    env_keys, env_state, (option, continuous), env_params
+                )
             done = terminated | truncated
             first_end = done & active
             recorded = {name: jnp.where(first_end, info[name], recorded[name]) for name in metric_names}
@@ -137,8 +143,11 @@ def make_policy_evaluate(policy, policy_carry, env, env_params, num_envs: int, n
 
 def path_frame(env_state) -> dict:
     """The cells `make_policy_evaluate(record_paths=True)` keeps of each step (maze states)."""
-    return {"agent": env_state.agent_pos, "background": env_state.background_pos,
-            "options_used": env_state.options_used}  # fmt: skip
+    return {
+        "agent": env_state.agent_pos,
+        "background": env_state.background_pos,
+        "options_used": env_state.options_used,
+    }
 
 
 def where_rows(mask: jax.Array, new, old):
@@ -184,8 +193,16 @@ def summarize(result: dict) -> dict:
     return summary
 
 
-def evaluate_on_host(policy, policy_carry, host_env, params, key: jax.Array, episodes_per_env: int = 1,
-                     max_steps: int = 100_000, num_codes: int = 0) -> dict:  # fmt: skip
+def evaluate_on_host(
+    policy,
+    policy_carry,
+    host_env,
+    params,
+    key: jax.Array,
+    episodes_per_env: int = 1,
+    max_steps: int = 100_000,
+    num_codes: int = 0,
+) -> dict:
     """The evaluation protocol on a host env (tart_jax.host_driver's contract), in a Python loop.
 
     Every env of `host_env` (a separate evaluation pool, seeded apart from training's: sims.aircombat.host_env.
@@ -215,8 +232,9 @@ def evaluate_on_host(policy, policy_carry, host_env, params, key: jax.Array, epi
         np.add.at(option_counts, (rows, np.asarray(option)[rows]), 1)
         if num_codes:
             np.add.at(code_counts, (rows, np.asarray(code)[rows]), 1)
-        obs, _, terminated, truncated, info = host_env.step(np.asarray(jax.random.split(step_key, num_envs)),
-                                                            (option, continuous))  # fmt: skip
+        obs, _, terminated, truncated, info = host_env.step(
+            np.asarray(jax.random.split(step_key, num_envs)), (option, continuous)
+        )
         done = np.asarray(terminated) | np.asarray(truncated)
         restarted = np.asarray(info.get("restarted", np.zeros(num_envs, bool)))
         if "episodes" in info:
@@ -232,8 +250,10 @@ def evaluate_on_host(policy, policy_carry, host_env, params, key: jax.Array, epi
             break
     else:
         short = sum(len(episodes) < episodes_per_env for episodes in finished)
-        raise RuntimeError(f"evaluate_on_host: {short} of {num_envs} envs did not finish {episodes_per_env} "
-                           f"episode(s) within max_steps = {max_steps}")  # fmt: skip
+        raise RuntimeError(
+            f"evaluate_on_host: {short} of {num_envs} envs did not finish {episodes_per_env} "
+            f"episode(s) within max_steps = {max_steps}"
+        )
     episodes = [episode for env_episodes in finished for episode in env_episodes]
     numeric = [name for name, value in episodes[0].items() if isinstance(value, bool | int | float | np.number)]
     result = {
@@ -259,8 +279,13 @@ def seed_batched_policy(policy, num_seeds: int):
         return None if x is None else jnp.reshape(x, (jnp.shape(x)[0] * jnp.shape(x)[1], *jnp.shape(x)[2:]))
 
     def batched(params, obs, memory, episode_start, key):
-        outputs = jax.vmap(policy)(params, jax.tree.map(split, obs), jax.tree.map(split, memory),
-                                   split(episode_start), jax.random.split(key, num_seeds))  # fmt: skip
+        outputs = jax.vmap(policy)(
+            params,
+            jax.tree.map(split, obs),
+            jax.tree.map(split, memory),
+            split(episode_start),
+            jax.random.split(key, num_seeds),
+        )
         return tuple(None if x is None else jax.tree.map(merge, x) for x in outputs)
 
     return batched

@@ -68,8 +68,10 @@ class SeedBatch:
         batch = cls(num_seeds, num_envs)
         if host_env.num_envs != batch.total:
             seeds = "" if num_seeds is None else f" = {num_seeds} seeds x {num_envs}"
-            raise ValueError(f"the host env has {host_env.num_envs} envs, the learner needs {batch.total}{seeds} "
-                             f"(config.num_envs is {num_envs})")  # fmt: skip
+            raise ValueError(
+                f"the host env has {host_env.num_envs} envs, the learner needs {batch.total}{seeds} "
+                f"(config.num_envs is {num_envs})"
+            )
         return batch
 
     def to_learner(self, tree):
@@ -95,8 +97,10 @@ class SeedBatch:
     def template(self, spec, start: Callable, init_from_obs: Callable):
         """The shapes and dtypes init would give, from the env's spec, without touching the env."""
         lead = (self.num_envs,) if self.num_seeds is None else (self.num_seeds, self.num_envs)
-        obs = {field.name: jax.ShapeDtypeStruct((*lead, *field.shape), bool if field.kind == MASK else jnp.float32)
-               for field in spec.observation}  # fmt: skip
+        obs = {
+            field.name: jax.ShapeDtypeStruct((*lead, *field.shape), bool if field.kind == MASK else jnp.float32)
+            for field in spec.observation
+        }
         keys = jax.ShapeDtypeStruct((*lead[:-1], 2), jnp.uint32)
         return jax.eval_shape(lambda key: init_from_obs(*start(key)[::2], obs), keys)
 
@@ -126,8 +130,9 @@ def make_host_train(config: TrainConfig, host_env, num_seeds: int | None = None)
         return (learner, carry), transition
 
     def update(learner: ppo.Learner, carry: ppo.RolloutCarry):
-        (learner, carry), trajectory = host_rollout(host_env, batch, config.rollout_steps, ppo_decide, ppo_record,
-                                                    (learner, carry))  # fmt: skip
+        (learner, carry), trajectory = host_rollout(
+            host_env, batch, config.rollout_steps, ppo_decide, ppo_record, (learner, carry)
+        )
         return learn(learner, carry, trajectory)
 
     def resume(carry: ppo.RolloutCarry) -> ppo.RolloutCarry:
@@ -143,8 +148,9 @@ def host_rollout(host_env, batch: SeedBatch, steps: int, decide: Callable, recor
     records = []
     for _ in range(steps):
         state, decision, action, step_key = decide(state)
-        obs, reward, terminated, truncated, info = host_env.step(batch.env_keys(step_key),
-                                                                 batch.to_env(jax.device_get(action)))  # fmt: skip
+        obs, reward, terminated, truncated, info = host_env.step(
+            batch.env_keys(step_key), batch.to_env(jax.device_get(action))
+        )
         truncated = np.asarray(truncated) | np.asarray(info.get("restarted", False))
         info = {"final_obs": info["final_obs"], **{name: info[name] for name in INFO_ARRAYS if name in info}}
         state, step_record = record(state, decision, batch.to_learner((obs, reward, terminated, truncated, info)))
@@ -152,8 +158,9 @@ def host_rollout(host_env, batch: SeedBatch, steps: int, decide: Callable, recor
     return state, batch.stack(records)
 
 
-def make_offpolicy_host_train(algorithm, train_config: TrainConfig, config, host_env, total_steps: int,
-                              num_seeds: int | None = None) -> HostTrainer:  # fmt: skip
+def make_offpolicy_host_train(
+    algorithm, train_config: TrainConfig, config, host_env, total_steps: int, num_seeds: int | None = None
+) -> HostTrainer:
     """The off-policy loop (tart_jax.baselines.offpolicy: PADDPG, P-DQN, MP-DQN, HyAR) driven from the host:
     (init, update, resume, template) as `make_host_train`, on one `OffPolicyState` per seed (its env_state None).
 
@@ -184,8 +191,9 @@ def make_offpolicy_host_train(algorithm, train_config: TrainConfig, config, host
         return init_from_obs(agent_key, key, batch.reset(host_env, reset_key))
 
     def update(state):
-        state, stats = host_rollout(host_env, batch, train_config.rollout_steps, offpolicy_decide, offpolicy_record,
-                                    state)  # fmt: skip
+        state, stats = host_rollout(
+            host_env, batch, train_config.rollout_steps, offpolicy_decide, offpolicy_record, state
+        )
         return learn(state, stats)
 
     def resume(state):

@@ -14,7 +14,7 @@
 | stage 1 (warm-up): only the representation | `epochs`: w_RL = 0 for `warmup_updates` |
 | (the next rollout's first contexts) | `finish_update` |
 
-The fused loss of one minibatch (`make_loss_fn`), Eq. (10):
+The fused loss of one minibatch (`objective.make_loss_fn`), Eq. (10):
 
     L_total = w_RL * L_RL + lambda_NCE * L_NCE + lambda_VQ * L_VQ,
 
@@ -39,7 +39,7 @@ import jax.numpy as jnp
 import optax
 
 from envs_jax.spec import spec_of
-from tart_jax import distributions, losses, observations, tart
+from tart_jax import losses, objective, observations, representation, tart
 from tart_jax.config import TrainConfig
 from tart_jax.trainer_state import Learner, RolloutCarry, RunnerState, Transition
 
@@ -82,8 +82,9 @@ def decide(agent: tart.Agent, params, carry: RolloutCarry):
     return carry.replace(key=key), decision, step_key
 
 
-def record(agent: tart.Agent, params, carry: RolloutCarry, decision: dict, obs, reward, terminated, truncated,
-           info: dict) -> tuple[RolloutCarry, Transition]:  # fmt: skip
+def record(
+    agent: tart.Agent, params, carry: RolloutCarry, decision: dict, obs, reward, terminated, truncated, info: dict
+) -> tuple[RolloutCarry, Transition]:
     """The step's Transition and the context update: obs, the K - 1 z's and the episode starts move on.
     info["final_obs"] is the finished episode's last observation (auto-reset contract of envs_jax.core)."""
     # bootstrap from the finished episode's last observation (only termination zeroes it, in gae)
@@ -152,13 +153,25 @@ def advantages(config: TrainConfig, carry: RolloutCarry, trajectory: Transition)
     """GAE per value head and the arrays the loss reads, env axis at 1 (T or K - 1 + T first)."""
 
     def gae(value, next_value):
-        return losses.gae(trajectory.reward, value, next_value, trajectory.terminated, trajectory.done, config.gamma,
-                          config.gae_lambda)  # fmt: skip
+        return losses.gae(
+            trajectory.reward,
+            value,
+            next_value,
+            trajectory.terminated,
+            trajectory.done,
+            config.gamma,
+            config.gae_lambda,
+        )
 
     advantages_d, returns_d = gae(trajectory.value_d, trajectory.next_value_d)
     advantages_c, returns_c = gae(trajectory.value_c, continuous_next_values(trajectory))
-    data = {"transition": trajectory, "advantages_d": advantages_d, "advantages_c": advantages_c,
-            "returns_d": returns_d, "returns_c": returns_c}  # fmt: skip
+    data = {
+        "transition": trajectory,
+        "advantages_d": advantages_d,
+        "advantages_c": advantages_c,
+        "returns_d": returns_d,
+        "returns_c": returns_c,
+    }
     if config.use_representation:  # only the representation loss reads the K - 1 steps before the rollout
         data["done_ext"] = jnp.concatenate([carry.done_history, trajectory.done])
         data["obs_ext"] = jax.tree.map(lambda p, x: jnp.concatenate([p, x]), carry.obs_history, trajectory.obs)
@@ -188,7 +201,7 @@ def epochs(config: TrainConfig, loss_fn: Callable, optimizer, learner: Learner, 
         keys = jax.random.split(nce_key, config.num_minibatches)
         (params, opt_state), (metrics, restart) = jax.lax.scan(minibatch_step, state, (minibatches, keys))
         if config.use_vq and config.codebook_restart:
-            params = tart.restart_dead_codes(params, restart["usage"].sum(0), restart["candidates"][-1])
+            params = representation.restart_dead_codes(params, restart["usage"].sum(0), restart["candidates"][-1])
         return (params, opt_state), metrics
 
     (params, opt_state), metrics = jax.lax.scan(
@@ -202,8 +215,9 @@ def epochs(config: TrainConfig, loss_fn: Callable, optimizer, learner: Learner, 
 def finish_update(config: TrainConfig, learner: Learner, carry: RolloutCarry, trajectory: Transition):
     """Carry the last K - 1 observations into the next rollout and count the update: (Learner, RolloutCarry)."""
     tail = config.rollout_steps - (config.history_len - 1)  # validate() ensures K <= T: the tail is in the rollout
-    carry = carry.replace(obs_history=jax.tree.map(lambda x: x[tail:], trajectory.obs),
-                          done_history=trajectory.done[tail:])  # fmt: skip
+    carry = carry.replace(
+        obs_history=jax.tree.map(lambda x: x[tail:], trajectory.obs), done_history=trajectory.done[tail:]
+    )
     return learner.replace(update=learner.update + 1), carry
 
 
@@ -229,83 +243,21 @@ def rollout_metrics(config: TrainConfig, agent: tart.Agent, trajectory: Transiti
     return metrics
 
 
-def learn(config: TrainConfig, agent: tart.Agent, loss_fn: Callable, optimizer, learner: Learner,
-          carry: RolloutCarry, trajectory: Transition):  # fmt: skip
+def learn(
+    config: TrainConfig,
+    agent: tart.Agent,
+    loss_fn: Callable,
+    optimizer,
+    learner: Learner,
+    carry: RolloutCarry,
+    trajectory: Transition,
+):
     """After a rollout of T steps: `advantages`, `epochs`, `finish_update`; (Learner, RolloutCarry, metrics of the
     update and of the rollout's episodes). Both drivers call this."""
     data = advantages(config, carry, trajectory)
     learner, next_carry, metrics = epochs(config, loss_fn, optimizer, learner, carry, data)
     learner, next_carry = finish_update(config, learner, next_carry, trajectory)
     return learner, next_carry, metrics | rollout_metrics(config, agent, trajectory)
-
-
-# --- The fused loss, Eq. (10) -------------------------------------------------------------------------------------
-
-
-def _normalize(advantages: jax.Array) -> jax.Array:
-    return (advantages - advantages.mean()) / (advantages.std() + 1e-8)
-
-
-def make_loss_fn(config: TrainConfig, agent: tart.Agent, terms: tuple[str, ...] = ("rl", "nce", "vq")):
-    """loss_fn(params, batch, rl_weight, key) -> (loss, (metrics, restart)): Eq. (10) on one minibatch.
-
-    `terms` (static) picks the parts computed: the trainer uses all three in ONE step; the benchmark builds
-    three single-term steps from the same function to compare. batch holds "transition" (T, Bm, ...),
-    "advantages_d/c", "returns_d/c" (T, Bm) and, with a representation, "obs_ext" (K - 1 + T, Bm, ...) and
-    "done_ext" (K - 1 + T, Bm). rl_weight () scales L_RL (0 in the warm-up stage).
-    """
-    k = config.history_len
-
-    def rl_loss(params, z: jax.Array, batch: dict):
-        """L_RL: the two clipped PPO terms, the two value losses and the entropy bonuses (Sec. III-D)."""
-        transition: Transition = batch["transition"]
-        z = tart.torso_sequence(agent, params, z, transition.torso_state, transition.episode_start)
-        logits = agent.apply(params, z, method=tart.Agent.discrete_logits)
-        discrete = distributions.masked_categorical(logits, observations.action_mask(agent.spec, transition.obs))
-        continuous = tart.continuous_policy(agent, params, z, transition.option, transition.code)
-        value_d, value_c = agent.apply(params, z, transition.option, transition.code, method=tart.Agent.values)
-        loss_d, aux_d = losses.ppo_policy_loss(discrete.log_prob(transition.option), transition.log_prob_d,
-                                               _normalize(batch["advantages_d"]), config.clip_eps)  # fmt: skip
-        loss_c, aux_c = losses.ppo_policy_loss(continuous.log_prob_pre_tanh(transition.pre_tanh),
-                                               transition.log_prob_c, _normalize(batch["advantages_c"]),
-                                               config.clip_eps)  # fmt: skip
-        loss_v = losses.value_loss(value_d, transition.value_d, batch["returns_d"], config.clip_eps)
-        loss_v = loss_v + losses.value_loss(value_c, transition.value_c, batch["returns_c"], config.clip_eps)
-        entropy_d, entropy_c = discrete.entropy().mean(), continuous.base_entropy().mean()
-        loss_rl = loss_d + loss_c + config.value_coef * loss_v
-        loss_rl = loss_rl - config.entropy_coef_discrete * entropy_d - config.entropy_coef_continuous * entropy_c
-        metrics = {
-            "loss_policy_discrete": loss_d,
-            "loss_policy_continuous": loss_c,
-            "loss_value": loss_v,
-            "entropy_discrete": entropy_d,
-            "entropy_continuous": entropy_c,
-            "approx_kl_discrete": aux_d["approx_kl"],
-            "approx_kl_continuous": aux_c["approx_kl"],
-        }
-        return loss_rl, metrics
-
-    def loss_fn(params, batch: dict, rl_weight: jax.Array, key: jax.Array):
-        transition: Transition = batch["transition"]
-        if config.use_representation:
-            z_ext = agent.apply(params, batch["obs_ext"], method=tart.Agent.encode)  # (K - 1 + T, Bm, Z)
-            z = z_ext[k - 1 :]
-        else:
-            z = agent.apply(params, transition.obs, method=tart.Agent.encode)  # (T, Bm, Z)
-        total, metrics, restart = jnp.float32(0.0), {}, {}
-        if "rl" in terms:
-            loss_rl, metrics = rl_loss(params, z, batch)
-            total = total + rl_weight * loss_rl
-        if config.use_representation and ("nce" in terms or "vq" in terms):
-            loss_rep, (rep_metrics, restart) = tart.representation_loss(
-                agent, params, z_ext, batch["done_ext"], transition.option, transition.pre_tanh, key, terms
-            )
-            total = total + loss_rep
-            metrics |= rep_metrics
-        metrics["loss_total"] = total
-        return total, (metrics, restart)
-
-    return loss_fn
 
 
 # --- The trainer: the pieces above, bound to one config and env ---------------------------------------------------
@@ -338,7 +290,7 @@ def make_parts(config: TrainConfig, env, env_params) -> TrainerParts:
     config.validate()
     agent = make_agent(config, env)
     optimizer = optax.chain(optax.clip_by_global_norm(config.max_grad_norm), optax.adam(config.learning_rate))
-    loss_fn = make_loss_fn(config, agent)
+    loss_fn = objective.make_loss_fn(config, agent)
     bind = functools.partial
     step = bind(env_step, config, agent, env, env_params)
     learn_ = bind(learn, config, agent, loss_fn, optimizer)

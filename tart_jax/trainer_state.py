@@ -81,8 +81,19 @@ class RunnerState:
 
 # Checkpoints written before RunnerState was nested (experiments.progress reads both) hold its leaves in the
 # order of the flat dataclass it was: these are its fields, in that order.
-FLAT_FIELDS = ("params", "opt_state", "env_state", "obs", "z_past", "episode_start", "obs_history", "done_history",
-               "key", "update", "torso_state")  # fmt: skip
+FLAT_FIELDS = (
+    "params",
+    "opt_state",
+    "env_state",
+    "obs",
+    "z_past",
+    "episode_start",
+    "obs_history",
+    "done_history",
+    "key",
+    "update",
+    "torso_state",
+)
 
 
 def to_flat(state: RunnerState) -> tuple:

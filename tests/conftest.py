@@ -92,8 +92,14 @@ LEARNING_WORDS = re.compile(r"(?:^|_)(?:learn|learns|learning|solve|solves|probe
 
 
 # the session's end-to-end runs (helpers/runs.py): a test that needs one, directly or through another fixture, is e2e
-E2E_FIXTURES = {"maze_tart_run", "maze_one_device_run", "maze_offpolicy_runs", "aircombat_tiny_run",
-                "aircombat_algo_runs", "sweep_smoke"}  # fmt: skip
+E2E_FIXTURES = {
+    "maze_tart_run",
+    "maze_one_device_run",
+    "maze_offpolicy_runs",
+    "aircombat_tiny_run",
+    "aircombat_algo_runs",
+    "sweep_smoke",
+}
 
 
 def pytest_configure(config):
@@ -102,13 +108,15 @@ def pytest_configure(config):
 
 def pytest_collection_modifyitems(config, items):
     problems = [
-        f"{item.nodeid}: named as a learning test, lacks the `learning` marker" for item in items
+        f"{item.nodeid}: named as a learning test, lacks the `learning` marker"
+        for item in items
         if LEARNING_WORDS.search(item.originalname or item.name) and item.get_closest_marker("learning") is None
     ] + [
         f"{item.nodeid}: uses an end-to-end run ({', '.join(sorted(E2E_FIXTURES & set(item.fixturenames)))}), "
-        "lacks the `e2e` marker" for item in items
+        "lacks the `e2e` marker"
+        for item in items
         if E2E_FIXTURES & set(getattr(item, "fixturenames", ())) and item.get_closest_marker("e2e") is None
-    ]  # fmt: skip
+    ]
     if problems:
         raise pytest.UsageError("markers that do not fit the tier (tests/conftest.py):\n  " + "\n  ".join(problems))
 

@@ -14,7 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from envs_jax.core import Environment
-from envs_jax.maze import dynamics, planner, tables
+from envs_jax.maze import dynamics, metrics, planner, tables
 from envs_jax.maze.types import BLOCKAGE_STEPS, BOOST, NOOP, NUM_OPTIONS, PENETRATION, EnvParams, EnvState
 from envs_jax.spec import GRID, MASK, VECTOR, EnvSpec, ObsField
 
@@ -83,11 +83,17 @@ class MazeEnv(Environment):
         and the heading a_c in [-1, 1]^2; HyAR predicts the change of the vector features."""
         m = self.obs_size
         return EnvSpec(
-            observation=(ObsField("local", (2, m, m), GRID), ObsField("vector", (len(VECTOR_FEATURES),), VECTOR),
-                         ObsField("action_mask", (NUM_OPTIONS,), MASK)),
-            num_options=NUM_OPTIONS, continuous_dim=2, continuous_low=-1.0, continuous_high=1.0,
+            observation=(
+                ObsField("local", (2, m, m), GRID),
+                ObsField("vector", (len(VECTOR_FEATURES),), VECTOR),
+                ObsField("action_mask", (NUM_OPTIONS,), MASK),
+            ),
+            num_options=NUM_OPTIONS,
+            continuous_dim=2,
+            continuous_low=-1.0,
+            continuous_high=1.0,
             dynamics_features="vector",
-        )  # fmt: skip
+        )
 
     def observation_space(self, params: EnvParams) -> gymnasium.spaces.Dict:
         m = self.obs_size
@@ -336,36 +342,8 @@ class MazeEnv(Environment):
         return dynamics.cell_to_pos(cells[jnp.argmin(held)], self.width)
 
     def episode_metrics(self, state: EnvState, terminated: jax.Array, params: EnvParams) -> dict[str, jax.Array]:
-        """Per-episode metrics, valid on the step where the episode ends (terminated | truncated)."""
-        free = ~params.walls[state.layout]
-        return {
-            "success": terminated,
-            "time_to_goal": jnp.where(terminated, state.time, params.horizon),  # TTG, = horizon on failure
-            # the option oracle's time of the episode's start and goal (static layout: a lower bound on Hard)
-            "oracle_time": state.oracle_time,
-            # TTG / oracle time of a successful episode (>= 1 on static layouts), 0 for a failed one; summaries
-            # average it over the successful episodes only (`tart_jax.evaluate.summarize`)
-            # (NaN where the oracle was not computed: maps over tables.ORACLE_MAX_CELLS with sampled starts)
-            "optimality_ratio": jnp.where(
-                state.oracle_time < 0,
-                jnp.nan,
-                jnp.where(terminated, state.time / jnp.maximum(state.oracle_time, 1), 0.0),
-            ),
-            "coverage": jnp.sum(state.visited & free) / params.free_count[state.layout],
-            "penetrations_used": state.options_used[0],
-            "boosts_used": state.options_used[1],
-            "useful_penetrations": state.useful_options[0],
-            "useful_boosts": state.useful_options[1],
-            "blockage_penetrations": state.blockage_penetrations,
-            "resolved_blockages": state.resolved_blockages,
-            "collisions": state.collisions,
-            "blocked_moves": state.blocked_moves,  # the collisions that only a background agent caused
-            "invalid_options": state.invalid_options,
-            "waypoints_reached": state.waypoints_reached,
-            "episode_return": state.episode_return,
-            "episode_length": state.time,
-            "layout": state.layout,
-        }
+        """Per-episode metrics, valid on the step where the episode ends (`metrics.episode_metrics`)."""
+        return metrics.episode_metrics(state, terminated, params)
 
     # ------------------------------------------------------------------------------------------
     # Observation

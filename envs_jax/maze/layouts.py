@@ -310,13 +310,23 @@ DIFFICULTIES = {
     # Medium: 20x20 mazes with complex layouts, calibrated (docs/maze.md "Calibration"): loop-free corridor mazes and
     # the "bands" sampler, so half of the episodes need options to finish within T.
     "medium": DifficultySpec(
-        size=20, num_background_agents=0, min_start_goal_distance=12, kind="long-maze", min_free_cells=190,
-        sampling="bands", min_long_pair_share=0.05,
+        size=20,
+        num_background_agents=0,
+        min_start_goal_distance=12,
+        kind="long-maze",
+        min_free_cells=190,
+        sampling="bands",
+        min_long_pair_share=0.05,
     ),
     # Hard: the Medium kind with 8 background agents (congestion in narrow passages).
     "hard": DifficultySpec(
-        size=20, num_background_agents=8, min_start_goal_distance=12, kind="long-maze", min_free_cells=190,
-        sampling="bands", min_long_pair_share=0.05,
+        size=20,
+        num_background_agents=8,
+        min_start_goal_distance=12,
+        kind="long-maze",
+        min_free_cells=190,
+        sampling="bands",
+        min_long_pair_share=0.05,
     ),
     # The first benchmark's Medium and Hard, kept under their own names: braided mazes whose shortest paths all
     # fit in T, pairs by distance only. A waypoint follower that never uses an option solves every static episode.
@@ -326,7 +336,7 @@ DIFFICULTIES = {
     "hard-lenient": DifficultySpec(
         size=20, num_background_agents=8, min_start_goal_distance=12, kind="maze", min_free_cells=220
     ),
-}  # fmt: skip
+}
 
 # the seed base of each difficulty's layouts: Hard's maps are not Medium's with agents added, and the lenient
 # sets keep the layouts they had

@@ -48,8 +48,15 @@ class StateGraph:
         return self.successor.shape[0]
 
     def state_index(self, cell, penetrations_left, boosts_left, penetration_timer=0, boost_timer=0):
-        return _encode(cell, penetrations_left, boosts_left, penetration_timer, boost_timer, self.option_budget,
-                       self.option_duration)  # fmt: skip
+        return _encode(
+            cell,
+            penetrations_left,
+            boosts_left,
+            penetration_timer,
+            boost_timer,
+            self.option_budget,
+            self.option_duration,
+        )
 
     def start_state(self, cell):
         """The state an episode starts in at `cell`: every use left, nothing active."""
@@ -59,8 +66,9 @@ class StateGraph:
 def _encode(cell, penetrations_left, boosts_left, penetration_timer, boost_timer, option_budget, option_duration):
     """The state index of (cell, uses left, active steps left); `_decode` is its inverse over every state."""
     levels, timers = option_budget + 1, max(option_duration, 1)
-    return (((np.asarray(cell) * levels + penetrations_left) * levels + boosts_left) * timers
-            + penetration_timer) * timers + boost_timer  # fmt: skip
+    return (
+        ((np.asarray(cell) * levels + penetrations_left) * levels + boosts_left) * timers + penetration_timer
+    ) * timers + boost_timer
 
 
 def _decode(num_cells: int, option_budget: int, option_duration: int) -> tuple[np.ndarray, ...]:
@@ -128,9 +136,14 @@ def build_graph(walls: np.ndarray, option_budget: int, option_duration: int) -> 
     )
     final_cell = final[..., 0] * width + final[..., 1]
     successor = _encode(
-        final_cell, budget_after[..., 0], budget_after[..., 1], timer_after[..., 0], timer_after[..., 1],
-        option_budget, option_duration,
-    ).astype(np.int32)  # fmt: skip
+        final_cell,
+        budget_after[..., 0],
+        budget_after[..., 1],
+        timer_after[..., 0],
+        timer_after[..., 1],
+        option_budget,
+        option_duration,
+    ).astype(np.int32)
     first_cell = first[..., 0] * width + first[..., 1]
     hits = np.stack([first_cell, final_cell], -1).astype(np.int32)
     free = ~walls.ravel()

@@ -186,8 +186,9 @@ def render_heatmap(
         axes.plot(cells[:, 1], cells[:, 0], color="tab:green", linewidth=1.0, alpha=0.7, linestyle="--")
         uses = ", ".join(f"{int((options == o).sum())} {OPTION_STYLES[o][0].lower()}" for o in sorted(OPTION_STYLES))
         label = f"oracle path ({oracle_path.steps} steps: {uses})"
-        axes.scatter(cells[:, 1], cells[:, 0], s=30, marker="o", color="tab:green", edgecolor="white", zorder=6,
-                     label=label)  # fmt: skip
+        axes.scatter(
+            cells[:, 1], cells[:, 0], s=30, marker="o", color="tab:green", edgecolor="white", zorder=6, label=label
+        )
         for option, (name, marker, color) in OPTION_STYLES.items():
             chosen = cells[:-1][options == option]
             if len(chosen):

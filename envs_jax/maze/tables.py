@@ -173,8 +173,9 @@ def build_params(
             raise ValueError(f"{name} {cell} is a wall cell")
     cells = height * width
     uses_window_field = num_background_agents > 0 and planner_sweeps > 0
-    needed_bytes = table_bytes(num_layouts, height, width, obs_radius, 2 if sampling == "bands" else 1,
-                               uses_window_field)  # fmt: skip
+    needed_bytes = table_bytes(
+        num_layouts, height, width, obs_radius, 2 if sampling == "bands" else 1, uses_window_field
+    )
     if needed_bytes > max_table_bytes:
         raise ValueError(
             f"{num_layouts} layout(s) of {height}x{width} cells need about {needed_bytes / 2**20:.0f} MB of lookup "

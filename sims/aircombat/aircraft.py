@@ -123,9 +123,11 @@ class Aircraft:
         manager = self.fdm.get_property_manager()
         self._state_nodes = [manager.get_node(p.name, False) for p in props.STATE]
         self._control_nodes = [manager.get_node(p.name, False) for p in props.CONTROLS]
-        missing = [p.name for p, n in zip(props.STATE + props.CONTROLS, self._state_nodes + self._control_nodes,
-                                          strict=True)
-                   if n is None]  # fmt: skip
+        missing = [
+            p.name
+            for p, n in zip(props.STATE + props.CONTROLS, self._state_nodes + self._control_nodes, strict=True)
+            if n is None
+        ]
         if missing:
             raise RuntimeError(f"JSBSim model '{self.MODEL}' lacks properties {missing}")
         self.trimmed = False
@@ -135,11 +137,20 @@ class Aircraft:
         lat, lon, _ = neu_to_geodetic(np.array([initial.north_m, initial.east_m, 0.0]), self.origin)
         fdm = self.fdm
         for prop, value in (
-            (props.IC_LAT, lat), (props.IC_LON, lon), (props.IC_TERRAIN, 0.0),
-            (props.IC_ALTITUDE, initial.altitude_m / FT), (props.IC_HEADING, math.degrees(initial.heading_rad) % 360),
-            (props.IC_TRUE_AIRSPEED, initial.speed_mps / FT), (props.IC_ALPHA, LEVEL_ALPHA_DEG), (props.IC_BETA, 0.0),
-            (props.IC_GAMMA, 0.0), (props.IC_P, 0.0), (props.IC_Q, 0.0), (props.IC_R, 0.0), (props.IC_ROLL, 0.0),
-        ):  # fmt: skip
+            (props.IC_LAT, lat),
+            (props.IC_LON, lon),
+            (props.IC_TERRAIN, 0.0),
+            (props.IC_ALTITUDE, initial.altitude_m / FT),
+            (props.IC_HEADING, math.degrees(initial.heading_rad) % 360),
+            (props.IC_TRUE_AIRSPEED, initial.speed_mps / FT),
+            (props.IC_ALPHA, LEVEL_ALPHA_DEG),
+            (props.IC_BETA, 0.0),
+            (props.IC_GAMMA, 0.0),
+            (props.IC_P, 0.0),
+            (props.IC_Q, 0.0),
+            (props.IC_R, 0.0),
+            (props.IC_ROLL, 0.0),
+        ):
             fdm[prop.name] = value
         # zero the previous episode's commands and trim: the trim (if on) starts its search from them
         for node in self._control_nodes:

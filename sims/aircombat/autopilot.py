@@ -43,8 +43,13 @@ def _clip(x: float, lo: float, hi: float) -> float:
     return lo if x < lo else hi if x > hi else x
 
 
-def hold(state: AircraftState, heading_rad: float, altitude_m: float, speed_mps: float,
-         gains: AutopilotGains = AutopilotGains()) -> np.ndarray:  # fmt: skip
+def hold(
+    state: AircraftState,
+    heading_rad: float,
+    altitude_m: float,
+    speed_mps: float,
+    gains: AutopilotGains = AutopilotGains(),
+) -> np.ndarray:
     """(4,) FCS commands that turn onto `heading_rad` and hold `altitude_m` and true airspeed `speed_mps`."""
     g = gains
     bank_cmd = _clip(g.bank_per_heading * wrap_angle(heading_rad - state.heading_rad), -g.max_bank_rad, g.max_bank_rad)
@@ -57,8 +62,9 @@ def hold(state: AircraftState, heading_rad: float, altitude_m: float, speed_mps:
     return np.array([aileron, _clip(elevator, ELEVATOR_MIN, ELEVATOR_MAX), 0.0, _throttle(state, speed_mps, g)])
 
 
-def pursue(state: AircraftState, aim_point_m: np.ndarray, speed_mps: float,
-           gains: AutopilotGains = AutopilotGains()) -> np.ndarray:  # fmt: skip
+def pursue(
+    state: AircraftState, aim_point_m: np.ndarray, speed_mps: float, gains: AutopilotGains = AutopilotGains()
+) -> np.ndarray:
     """(4,) FCS commands that put the lift vector on `aim_point_m` and pull the nose onto it (lift-vector pursuit).
 
     Roll so the aim point lies in the plane of symmetry above the canopy, then pull; the roll correction fades

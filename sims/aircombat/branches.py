@@ -20,8 +20,9 @@ from sims.aircombat.geometry import Origin
 BRANCH_ID_STRIDE = 0x10000  # branch b's objects are ids + (b + 1) * stride: no two branches share an id
 
 
-def branch_acmi_lines(branches: list[tuple[str, list[dict]]], origin: Origin = replay.DEFAULT_ORIGIN,
-                      title: str = "Branches of one state") -> list[str]:  # fmt: skip
+def branch_acmi_lines(
+    branches: list[tuple[str, list[dict]]], origin: Origin = replay.DEFAULT_ORIGIN, title: str = "Branches of one state"
+) -> list[str]:
     """One ACMI file of several episodes that share their time axis (experiments.modes' branches of one state):
     every (label, frames) pair's aircraft and missiles as objects of their own, named with the label."""
     lines = replay.acmi_header(origin, title)
@@ -34,8 +35,13 @@ def branch_acmi_lines(branches: list[tuple[str, list[dict]]], origin: Origin = r
     return lines
 
 
-def plot_branches(path: str | Path, branches: list[tuple[str, list[dict]]], title: str = "Branches of one state",
-                  figsize: tuple[float, float] = (9.0, 7.0), dpi: int = 100) -> Path:  # fmt: skip
+def plot_branches(
+    path: str | Path,
+    branches: list[tuple[str, list[dict]]],
+    title: str = "Branches of one state",
+    figsize: tuple[float, float] = (9.0, 7.0),
+    dpi: int = 100,
+) -> Path:
     """The 3-D tracks of several episodes from one branch point (experiments.modes), one colour per branch.
 
     Each branch's ownship track is a solid line in its colour, the opponent's a thin dotted one in the same colour,
@@ -64,11 +70,22 @@ def plot_branches(path: str | Path, branches: list[tuple[str, list[dict]]], titl
             everything.append(track)
             axes.plot(*track.T, color=color, linestyle="--", linewidth=0.8)
         for option in ("missile", "countermeasure"):
-            points = [frame["ownship"]["position_m"][[1, 0, 2]] / 1000.0 for frame in frames
-                      for side, used in frame.get("options", []) if side == "ownship" and used == option]  # fmt: skip
+            points = [
+                frame["ownship"]["position_m"][[1, 0, 2]] / 1000.0
+                for frame in frames
+                for side, used in frame.get("options", [])
+                if side == "ownship" and used == option
+            ]
             if points:
-                axes.scatter(*np.array(points).T, color=color, marker=replay.OPTION_MARKERS[option][0], s=70,
-                             edgecolors="black", linewidths=0.6, zorder=11)  # fmt: skip
+                axes.scatter(
+                    *np.array(points).T,
+                    color=color,
+                    marker=replay.OPTION_MARKERS[option][0],
+                    s=70,
+                    edgecolors="black",
+                    linewidths=0.6,
+                    zorder=11,
+                )
     start = branches[0][1][0]["ownship"]["position_m"][[1, 0, 2]] / 1000.0
     axes.scatter(*start, color="tab:green", marker="s", s=60, edgecolors="black", label="branch point", zorder=12)
     if everything:
@@ -89,8 +106,12 @@ def plot_branches(path: str | Path, branches: list[tuple[str, list[dict]]], titl
     return replay.atomic_write(path, lambda file: figure.savefig(file, format="png", dpi=dpi))
 
 
-def write_branch_acmi(path: str | Path, branches: list[tuple[str, list[dict]]], origin: Origin = replay.DEFAULT_ORIGIN,
-                      title: str = "Branches of one state") -> Path:  # fmt: skip
+def write_branch_acmi(
+    path: str | Path,
+    branches: list[tuple[str, list[dict]]],
+    origin: Origin = replay.DEFAULT_ORIGIN,
+    title: str = "Branches of one state",
+) -> Path:
     """`branch_acmi_lines` written as a Tacview ACMI 2.1 text file, atomically. Returns the path."""
     text = "\n".join(branch_acmi_lines(branches, origin, title)) + "\n"
     return replay.atomic_write(path, lambda file: file.write(text.encode("utf-8")))

@@ -76,8 +76,12 @@ def tally(episodes: list[dict]) -> dict:
     crashes = sum(episode["end_cause"].startswith("crashed") for episode in episodes)
     n = len(episodes)
     return {
-        "episodes": n, "wins": outcomes.count("win"), "wins_by_kill": outcomes.count("win") - crashes,
-        "wins_by_crash": crashes, "losses": outcomes.count("loss"), "draws": outcomes.count("draw"),
+        "episodes": n,
+        "wins": outcomes.count("win"),
+        "wins_by_kill": outcomes.count("win") - crashes,
+        "wins_by_crash": crashes,
+        "losses": outcomes.count("loss"),
+        "draws": outcomes.count("draw"),
         "win_rate": outcomes.count("win") / n if n else float("nan"),
         "opponent_missiles_fired": float(np.mean([e["opponent_missiles_fired"] for e in episodes])) if n else 0.0,
-    }  # fmt: skip
+    }

@@ -30,9 +30,18 @@ from sims.aircombat.scenarios import ScenarioConfig, get_scenario
 OWNSHIP, OPPONENT = "ownship", "opponent"
 # every `episode["end_cause"]` the env reports (see `_cause`): successes first, then the ownship's losses
 END_CAUSES = (
-    "opponent_shot_down_missile", "opponent_shot_down_gun", "opponent_crashed", "shot_down_missile", "shot_down_gun",
-    "crashed_floor", "crashed_overload", "crashed_nonfinite", "collision", "mutual_loss", "timeout",
-)  # fmt: skip
+    "opponent_shot_down_missile",
+    "opponent_shot_down_gun",
+    "opponent_crashed",
+    "shot_down_missile",
+    "shot_down_gun",
+    "crashed_floor",
+    "crashed_overload",
+    "crashed_nonfinite",
+    "collision",
+    "mutual_loss",
+    "timeout",
+)
 
 
 class _Side:
@@ -47,12 +56,19 @@ class _Side:
     def describe(self) -> dict:
         s, a = self.state, self.arsenal
         return {
-            "altitude_m": s.altitude_m, "roll_rad": s.roll_rad, "pitch_rad": s.pitch_rad,
-            "heading_rad": s.heading_rad, "airspeed_mps": s.true_airspeed_mps, "position_m": np.array(s.position_m),
-            "velocity_mps": np.array(s.velocity_mps), "missiles_left": a.missiles_left,
-            "countermeasures_left": a.countermeasures_left, "health": a.health, "locked": a.locked,
+            "altitude_m": s.altitude_m,
+            "roll_rad": s.roll_rad,
+            "pitch_rad": s.pitch_rad,
+            "heading_rad": s.heading_rad,
+            "airspeed_mps": s.true_airspeed_mps,
+            "position_m": np.array(s.position_m),
+            "velocity_mps": np.array(s.velocity_mps),
+            "missiles_left": a.missiles_left,
+            "countermeasures_left": a.countermeasures_left,
+            "health": a.health,
+            "locked": a.locked,
             "alive": self.alive,
-        }  # fmt: skip
+        }
 
 
 class AirCombatEnv(gym.Env):
@@ -88,8 +104,10 @@ class AirCombatEnv(gym.Env):
         super().reset(seed=seed)
         cfg = self.scenario
         own_init, opp_init = cfg.geometry.sample(self.np_random)
-        for side, init, weapon_cfg in ((self._own, own_init, cfg.ownship_weapons),
-                                       (self._opp, opp_init, cfg.opponent_weapons)):  # fmt: skip
+        for side, init, weapon_cfg in (
+            (self._own, own_init, cfg.ownship_weapons),
+            (self._opp, opp_init, cfg.opponent_weapons),
+        ):
             if seed is not None:  # a fresh FDM: bitwise-repeatable seeded episodes (see Aircraft.rebuild)
                 side.aircraft.rebuild()
             side.state = side.aircraft.reset(init)
@@ -129,11 +147,15 @@ class AirCombatEnv(gym.Env):
         elif truncated:
             self._end_cause = "timeout"
         reward = rewards.step_reward(
-            self._own_rel, cfg.reward, cfg.max_steps,
-            killed=not opp.alive and own.alive, shot_down=own.lost_to in ("missile", "gun"),
+            self._own_rel,
+            cfg.reward,
+            cfg.max_steps,
+            killed=not opp.alive and own.alive,
+            shot_down=own.lost_to in ("missile", "gun"),
             crashed=own.lost_to in ("floor", "overload", "nonfinite", "collision"),
-            fired_missile=own_outcome.launched is not None, fired_countermeasure=own_outcome.defeated is not None,
-        )  # fmt: skip
+            fired_missile=own_outcome.launched is not None,
+            fired_countermeasure=own_outcome.defeated is not None,
+        )
         self._return += reward
         info = self._info(events)
         if terminated or truncated:
@@ -158,8 +180,18 @@ class AirCombatEnv(gym.Env):
         return option, a_c
 
     def _execute(self, side: _Side, other: _Side, option, mask, threat, time_s, events) -> weapons.OptionOutcome:
-        outcome = weapons.execute_option(option, mask, side.arsenal, other.arsenal, side.name, side.state.position_m,
-                                         side.state.velocity_mps, threat, time_s, len(self._missiles))  # fmt: skip
+        outcome = weapons.execute_option(
+            option,
+            mask,
+            side.arsenal,
+            other.arsenal,
+            side.name,
+            side.state.position_m,
+            side.state.velocity_mps,
+            threat,
+            time_s,
+            len(self._missiles),
+        )
         if outcome.launched is not None:
             self._missiles.append(outcome.launched)
             events.append(f"{side.name} fired missile {outcome.launched.id}")
@@ -209,8 +241,10 @@ class AirCombatEnv(gym.Env):
                 cause = "nonfinite"
             elif s.altitude_m < cfg.floor_m:
                 cause = "floor"
-            elif s.time_s > cfg.overload_grace_s and max(abs(s.load_g[0]), abs(s.load_g[1]),
-                                                         abs(s.load_g[2] + 1.0)) > cfg.max_load_g:  # fmt: skip
+            elif (
+                s.time_s > cfg.overload_grace_s
+                and max(abs(s.load_g[0]), abs(s.load_g[1]), abs(s.load_g[2] + 1.0)) > cfg.max_load_g
+            ):
                 cause = "overload"
             if cause:
                 side.alive, side.lost_to = False, cause
@@ -267,8 +301,16 @@ class AirCombatEnv(gym.Env):
     def _view(self, side: str, observe: bool) -> PilotView:
         me, other, rel = self._seat(side)
         mask = self._own_mask if side == OWNSHIP else self._opp_mask
-        return PilotView(me.state, other.state, rel, mask.copy(), self._incoming(side), self._steps * self._agent_dt,
-                         self.scenario.floor_m, self._observe(side) if observe else None)  # fmt: skip
+        return PilotView(
+            me.state,
+            other.state,
+            rel,
+            mask.copy(),
+            self._incoming(side),
+            self._steps * self._agent_dt,
+            self.scenario.floor_m,
+            self._observe(side) if observe else None,
+        )
 
     def _incoming(self, defender: str) -> Missile | None:
         position = (self._own if defender == OWNSHIP else self._opp).state.position_m
@@ -278,8 +320,16 @@ class AirCombatEnv(gym.Env):
         """The observation from `side`'s seat (the opponent's: the same catalog with the aircraft swapped)."""
         me, other, rel = self._seat(side)
         in_flight = sum(m.active and m.launcher == side for m in self._missiles)
-        return obs_mod.observe(me.state, other.state, rel, me.arsenal, other.arsenal, self._incoming(side),
-                               in_flight, self._steps / self.scenario.max_steps)  # fmt: skip
+        return obs_mod.observe(
+            me.state,
+            other.state,
+            rel,
+            me.arsenal,
+            other.arsenal,
+            self._incoming(side),
+            in_flight,
+            self._steps / self.scenario.max_steps,
+        )
 
     def _info(self, events: list[str]) -> dict:
         return {
@@ -296,7 +346,7 @@ class AirCombatEnv(gym.Env):
                     "result": m.result,
                 }
                 for m in self._missiles
-            ],  # fmt: skip
+            ],
             "time_s": self._steps * self._agent_dt,
             "events": events,
         }

@@ -131,7 +131,8 @@ def make_host_env(scenario: Any, num_envs: int, num_workers: int | None = None, 
     return PoolHostEnv(make_pool(scenario, num_envs, num_workers, seed, **kw))
 
 
-def make_evaluation_env(scenario: Any, num_envs: int, seed: int = 0, num_workers: int | None = None,
-                        **kw) -> PoolHostEnv:  # fmt: skip
+def make_evaluation_env(
+    scenario: Any, num_envs: int, seed: int = 0, num_workers: int | None = None, **kw
+) -> PoolHostEnv:
     """A held-out evaluation env: evaluation pool `seed` (`evaluation_seed`), every reset from the same seeds."""
     return PoolHostEnv(make_pool(scenario, num_envs, num_workers, evaluation_seed(seed), **kw), use_keys=False)

@@ -61,19 +61,25 @@ class NumpyPolicy:
     """The actor of an exported policy. `heads(obs, mask)` batches over leading axes; float32 throughout."""
 
     def __init__(self, arrays: dict[str, np.ndarray]):
-        missing = [f"{layer}/{part}" for layer in LAYERS for part in ("kernel", "bias")
-                   if f"{layer}/{part}" not in arrays]  # fmt: skip
+        missing = [
+            f"{layer}/{part}" for layer in LAYERS for part in ("kernel", "bias") if f"{layer}/{part}" not in arrays
+        ]
         missing += [name for name in ("action_low", "action_high") if name not in arrays]
         if missing:
             raise ValueError(f"a learned policy needs the arrays {missing}, which are not in the file")
-        self.layers = {layer: (np.asarray(arrays[f"{layer}/kernel"], np.float32),
-                               np.asarray(arrays[f"{layer}/bias"], np.float32)) for layer in LAYERS}  # fmt: skip
+        self.layers = {
+            layer: (np.asarray(arrays[f"{layer}/kernel"], np.float32), np.asarray(arrays[f"{layer}/bias"], np.float32))
+            for layer in LAYERS
+        }
         low, high = (np.asarray(arrays[name], np.float32) for name in ("action_low", "action_high"))
         self.center, self.half_width = (low + high) / 2, (high - low) / 2
         state_dim = self.layers[PHI[-1]][0].shape[1]
         # each chain of layers must fit end to end: this also refuses a TART actor, whose pi_c reads more than z
-        for chain, inputs, outputs in ((PHI, obs_mod.OBS_DIM, state_dim), (DISCRETE_HEAD, state_dim, None),
-                                       (CONTINUOUS_HEAD, state_dim, 2 * low.size)):  # fmt: skip
+        for chain, inputs, outputs in (
+            (PHI, obs_mod.OBS_DIM, state_dim),
+            (DISCRETE_HEAD, state_dim, None),
+            (CONTINUOUS_HEAD, state_dim, 2 * low.size),
+        ):
             width = inputs
             for layer in chain:
                 kernel, bias = self.layers[layer]
@@ -155,8 +161,9 @@ def check_agreement(path: str | Path) -> dict:
         raise ValueError(f"{manifest_file} lists the arrays {manifest.get('arrays')}, {path} holds {shapes}")
     features = [p.name for p in obs_mod.OBSERVATION]
     if manifest.get("observation") != features:
-        raise ValueError(f"{path} was trained on the observation {manifest.get('observation')}, the env observes "
-                         f"{features}")  # fmt: skip
+        raise ValueError(
+            f"{path} was trained on the observation {manifest.get('observation')}, the env observes {features}"
+        )
     return manifest
 
 

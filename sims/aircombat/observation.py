@@ -68,8 +68,16 @@ _HALF_WIDTH = np.array([(p.high - p.low) / 2 for p in OBSERVATION])
 _CENTER = _LOW + _HALF_WIDTH
 
 
-def observe(own: AircraftState, target: AircraftState, rel: Relative, arsenal: Arsenal, target_arsenal: Arsenal,
-            threat: Missile | None, own_in_flight: int, time_fraction: float) -> np.ndarray:  # fmt: skip
+def observe(
+    own: AircraftState,
+    target: AircraftState,
+    rel: Relative,
+    arsenal: Arsenal,
+    target_arsenal: Arsenal,
+    threat: Missile | None,
+    own_in_flight: int,
+    time_fraction: float,
+) -> np.ndarray:
     """(OBS_DIM,) float32 normalized observation; non-finite inputs become 0 so a crash step stays usable."""
     u, v, w = own.to_body(own.velocity_mps)
     (px, py, pz), (qx, qy, qz) = own.position_m, target.position_m
@@ -83,15 +91,42 @@ def observe(own: AircraftState, target: AircraftState, rel: Relative, arsenal: A
         inverse = 1.0 / max(threat_range, 1e-6)
         threat_los = own.to_body(((mx - px) * inverse, (my - py) * inverse, (mz - pz) * inverse))
     cfg = arsenal.config
-    raw = np.array([
-        own.altitude_m, math.sin(own.roll_rad), math.cos(own.roll_rad), math.sin(own.pitch_rad),
-        math.cos(own.pitch_rad), u, v, w, own.true_airspeed_mps, own.velocity_mps[2], *own.load_g, *own.rates_rps,
-        rel.range_m, rel.ao, rel.ta, rel.ata_nose, *los, rel.closure_mps, rel.dz_m,
-        target.true_airspeed_mps - own.true_airspeed_mps, target_arsenal.health,
-        min(arsenal.lock_held_s / cfg.lock_time_s, 1.0), float(arsenal.locked), float(gun_in_envelope(rel, cfg)),
-        float(threat is not None), threat_range, *threat_los, arsenal.missiles_left, arsenal.countermeasures_left,
-        own_in_flight, arsenal.health, time_fraction,
-    ])  # fmt: skip
+    raw = np.array(
+        [
+            own.altitude_m,
+            math.sin(own.roll_rad),
+            math.cos(own.roll_rad),
+            math.sin(own.pitch_rad),
+            math.cos(own.pitch_rad),
+            u,
+            v,
+            w,
+            own.true_airspeed_mps,
+            own.velocity_mps[2],
+            *own.load_g,
+            *own.rates_rps,
+            rel.range_m,
+            rel.ao,
+            rel.ta,
+            rel.ata_nose,
+            *los,
+            rel.closure_mps,
+            rel.dz_m,
+            target.true_airspeed_mps - own.true_airspeed_mps,
+            target_arsenal.health,
+            min(arsenal.lock_held_s / cfg.lock_time_s, 1.0),
+            float(arsenal.locked),
+            float(gun_in_envelope(rel, cfg)),
+            float(threat is not None),
+            threat_range,
+            *threat_los,
+            arsenal.missiles_left,
+            arsenal.countermeasures_left,
+            own_in_flight,
+            arsenal.health,
+            time_fraction,
+        ]
+    )
     obs = (raw - _CENTER) / _HALF_WIDTH
     if not math.isfinite(obs.sum()):  # nan_to_num costs more than the rest of this function: only on a crash
         obs = np.nan_to_num(obs, nan=0.0, posinf=CLIP, neginf=-CLIP)

@@ -52,13 +52,27 @@ class PilotConfig:
 
 EVADER = PilotConfig("evader", cruise_speed_mps=230.0, evade_when_pursued=True)
 REACTIVE = PilotConfig(
-    "reactive", lead_time_s=1.0, fire_missiles=True, max_launch_range_m=9000.0, launch_interval_s=20.0,
-    fire_gun=True, use_countermeasures=True, beam_range_m=6000.0,
-)  # fmt: skip
+    "reactive",
+    lead_time_s=1.0,
+    fire_missiles=True,
+    max_launch_range_m=9000.0,
+    launch_interval_s=20.0,
+    fire_gun=True,
+    use_countermeasures=True,
+    beam_range_m=6000.0,
+)
 PURSUER = PilotConfig(
-    "pursuer", cruise_speed_mps=280.0, pursuit_speed_mps=300.0, lead_time_s=0.5, lead_time_max_s=2.0,
-    fire_missiles=True, max_launch_range_m=14_000.0, launch_interval_s=5.0, fire_gun=True, use_countermeasures=True,
-)  # fmt: skip
+    "pursuer",
+    cruise_speed_mps=280.0,
+    pursuit_speed_mps=300.0,
+    lead_time_s=0.5,
+    lead_time_max_s=2.0,
+    fire_missiles=True,
+    max_launch_range_m=14_000.0,
+    launch_interval_s=5.0,
+    fire_gun=True,
+    use_countermeasures=True,
+)
 PILOTS = {p.name: p for p in (EVADER, REACTIVE, PURSUER)}
 
 
@@ -101,8 +115,12 @@ class ScriptedPilot:
             return DEFENSE
         if cfg.fire_gun and mask[GUN]:
             return GUN
-        if (cfg.fire_missiles and mask[MISSILE] and view.rel.range_m <= cfg.max_launch_range_m
-                and view.time_s - self.last_launch_s >= cfg.launch_interval_s):  # fmt: skip
+        if (
+            cfg.fire_missiles
+            and mask[MISSILE]
+            and view.rel.range_m <= cfg.max_launch_range_m
+            and view.time_s - self.last_launch_s >= cfg.launch_interval_s
+        ):
             self.last_launch_s = view.time_s
             return MISSILE
         return NOOP

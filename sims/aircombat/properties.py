@@ -52,8 +52,28 @@ NY = Property("accelerations/n-pilot-y-norm", "g", -10.0, 10.0, "pilot load fact
 NZ = Property("accelerations/n-pilot-z-norm", "g", -10.0, 10.0, "pilot load factor, body z (-1 in level flight)")
 SIM_TIME = Property("simulation/sim-time-sec", "s", 0.0, 1e6, "simulated time")
 
-STATE = (LAT, LON, ALTITUDE, ROLL, PITCH, HEADING, V_NORTH, V_EAST, V_DOWN, AIRSPEED, TRUE_AIRSPEED, MACH,
-         P, Q, R, ALPHA, NX, NY, NZ, SIM_TIME)  # fmt: skip
+STATE = (
+    LAT,
+    LON,
+    ALTITUDE,
+    ROLL,
+    PITCH,
+    HEADING,
+    V_NORTH,
+    V_EAST,
+    V_DOWN,
+    AIRSPEED,
+    TRUE_AIRSPEED,
+    MACH,
+    P,
+    Q,
+    R,
+    ALPHA,
+    NX,
+    NY,
+    NZ,
+    SIM_TIME,
+)
 
 # --- controls written every agent step (fly-by-wire commands, aircombat.md Sec. 3) -------------------------
 AILERON = Property("fcs/aileron-cmd-norm", "1", -1.0, 1.0, "roll-rate command, +1 ~ +155-180 deg/s (roll right)")

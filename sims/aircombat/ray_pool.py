@@ -113,8 +113,16 @@ class RayEnvPool(EnvPool):
     """`EnvPool` whose `num_workers` workers are Ray actors (num_cpus_per_worker CPUs each); see the module
     docstring. Needs num_workers >= 1; joins a fresh local Ray instance if this process joined none."""
 
-    def __init__(self, env_fn, num_envs: int, num_workers: int = 1, seed: int = 0, timeout_s: float = 60.0,
-                 start_timeout_s: float = 120.0, num_cpus_per_worker: float = 1.0):  # fmt: skip
+    def __init__(
+        self,
+        env_fn,
+        num_envs: int,
+        num_workers: int = 1,
+        seed: int = 0,
+        timeout_s: float = 60.0,
+        start_timeout_s: float = 120.0,
+        num_cpus_per_worker: float = 1.0,
+    ):
         import ray
 
         if num_workers < 1:
@@ -144,8 +152,13 @@ class RayEnvPool(EnvPool):
 
     def _command(self, command: str, payloads: list) -> tuple[list, list[int]]:
         if command == "step":
-            payloads = [(self._arrays["a_d"][w.first : w.first + w.count].copy(),
-                         self._arrays["a_c"][w.first : w.first + w.count].copy()) for w in self._workers]  # fmt: skip
+            payloads = [
+                (
+                    self._arrays["a_d"][w.first : w.first + w.count].copy(),
+                    self._arrays["a_c"][w.first : w.first + w.count].copy(),
+                )
+                for w in self._workers
+            ]
         refs = [w.process.actor.command.remote(command, p) for w, p in zip(self._workers, payloads, strict=True)]
         indices = list(range(len(self._workers)))
         replies, dead = self._gather(indices, refs, self.timeout_s, command)

@@ -224,8 +224,10 @@ class AcmiObjects:
             line += f",TAS={acmi_number(aircraft['airspeed_mps'], 1)}"
             if object_id not in self.introduced:
                 coalition = "Allies" if name == "ownship" else "Enemies"
-                line += (f",Name=F-16,Type=Air+FixedWing,Color={COLORS[name]},Coalition={coalition},"
-                         f"Pilot={_escape(prefix + name)}")  # fmt: skip
+                line += (
+                    f",Name=F-16,Type=Air+FixedWing,Color={COLORS[name]},Coalition={coalition},"
+                    f"Pilot={_escape(prefix + name)}"
+                )
                 self.introduced.add(object_id)
             lines.append(line)
             for side, option in frame.get("options", []):  # Tacview shows messages on the object's timeline
@@ -340,11 +342,23 @@ def plot_tracks(
         axes.plot(*track.T, color=PLOT_COLORS[launcher], linestyle="--", linewidth=1.0, label=label)
     for option, (marker, label) in OPTION_MARKERS.items():
         for name in AIRCRAFT:
-            points = [frame[name]["position_m"][[1, 0, 2]] / 1000.0 for frame in frames
-                      for side, used in frame.get("options", []) if side == name and used == option]  # fmt: skip
+            points = [
+                frame[name]["position_m"][[1, 0, 2]] / 1000.0
+                for frame in frames
+                for side, used in frame.get("options", [])
+                if side == name and used == option
+            ]
             if points:
-                axes.scatter(*np.array(points).T, color=PLOT_COLORS[name], marker=marker, s=70, edgecolors="black",
-                             linewidths=0.6, zorder=11, label=f"{name} {label}")  # fmt: skip
+                axes.scatter(
+                    *np.array(points).T,
+                    color=PLOT_COLORS[name],
+                    marker=marker,
+                    s=70,
+                    edgecolors="black",
+                    linewidths=0.6,
+                    zorder=11,
+                    label=f"{name} {label}",
+                )
     if everything:
         points = np.concatenate(everything)  # (N, 3) km
         low, high = points.min(axis=0), points.max(axis=0)

@@ -40,8 +40,17 @@ def tail_chase_potential(rel: Relative, config: RewardConfig) -> float:
     return aspect * closeness
 
 
-def step_reward(rel: Relative, config: RewardConfig, max_steps: int, *, killed: bool, shot_down: bool,
-                crashed: bool, fired_missile: bool, fired_countermeasure: bool) -> float:  # fmt: skip
+def step_reward(
+    rel: Relative,
+    config: RewardConfig,
+    max_steps: int,
+    *,
+    killed: bool,
+    shot_down: bool,
+    crashed: bool,
+    fired_missile: bool,
+    fired_countermeasure: bool,
+) -> float:
     """The ownship's reward for one agent step (see the module docstring)."""
     potential = tail_chase_potential(rel, config)
     # a non-finite state (a crash step) has no geometry to shape from

@@ -89,8 +89,9 @@ class ScenarioConfig:
 
     def __post_init__(self):
         if self.sim_hz <= 0 or self.agent_hz <= 0 or self.sim_hz % self.agent_hz:
-            raise ValueError(f"ScenarioConfig: sim_hz ({self.sim_hz}) must be a positive multiple of "
-                             f"agent_hz ({self.agent_hz})")  # fmt: skip
+            raise ValueError(
+                f"ScenarioConfig: sim_hz ({self.sim_hz}) must be a positive multiple of agent_hz ({self.agent_hz})"
+            )
         if self.max_steps <= 0:
             raise ValueError(f"ScenarioConfig.max_steps must be positive, got {self.max_steps}")
         if not 0 <= self.floor_m < self.geometry.ownship_altitude_m[0]:
@@ -99,8 +100,10 @@ class ScenarioConfig:
             raise ValueError(f"ScenarioConfig.opponent must be a PilotConfig, got {self.opponent!r}")
         for entry in (*self.opponent_mix, *([self.opponent_policy] if self.opponent_policy is not None else [])):
             if not known_opponent(entry):
-                raise ValueError(f"ScenarioConfig: unknown opponent {entry!r}; use one of {sorted(PILOTS)} or a "
-                                 "learned pilot's .npz file")  # fmt: skip
+                raise ValueError(
+                    f"ScenarioConfig: unknown opponent {entry!r}; use one of {sorted(PILOTS)} or a "
+                    "learned pilot's .npz file"
+                )
 
     @property
     def substeps(self) -> int:
@@ -126,20 +129,30 @@ EASY = ScenarioConfig(
 # Medium: neutral start with opposite headings, laterally offset so the jets pass and merge after ~one turn.
 MEDIUM = ScenarioConfig(
     "medium",
-    Geometry(range_m=(9000.0, 12000.0), bearing_rad=(0.35, 0.6), heading_offset_rad=(math.pi - 0.2, math.pi + 0.2),
-             opponent_speed_mps=(230.0, 260.0), mirror=True),
+    Geometry(
+        range_m=(9000.0, 12000.0),
+        bearing_rad=(0.35, 0.6),
+        heading_offset_rad=(math.pi - 0.2, math.pi + 0.2),
+        opponent_speed_mps=(230.0, 260.0),
+        mirror=True,
+    ),
     opponent=REACTIVE,
-)  # fmt: skip
+)
 # Hard: neutral start with an immediate merge (head-on) against our learned pursuer (paper Sec. IV-B: a pursuer
 # "pre-trained and fixed"; ours is trained by experiments.opponent and shipped as LEARNED_PURSUER).
 LEARNED_PURSUER = "learned_pursuer.npz"
 HARD = ScenarioConfig(
     "hard",
-    Geometry(range_m=(8000.0, 11000.0), bearing_rad=(-0.08, 0.08), heading_offset_rad=(math.pi - 0.1, math.pi + 0.1),
-             opponent_speed_mps=(240.0, 270.0), mirror=True),
+    Geometry(
+        range_m=(8000.0, 11000.0),
+        bearing_rad=(-0.08, 0.08),
+        heading_offset_rad=(math.pi - 0.1, math.pi + 0.1),
+        opponent_speed_mps=(240.0, 270.0),
+        mirror=True,
+    ),
     opponent=PURSUER,
     opponent_policy=LEARNED_PURSUER,
-)  # fmt: skip
+)
 # Hard's geometry against the scripted armed pursuer (the Hard of the project before the learned one)
 HARD_SCRIPTED = replace(HARD, name="hard-scripted", opponent_policy=None)
 SCENARIOS = {s.name: s for s in (EASY, MEDIUM, HARD, HARD_SCRIPTED)}
@@ -186,7 +199,8 @@ def curriculum_for(target: str | ScenarioConfig, stages=CURRICULUM) -> tuple[tup
     levels = {"easy": 0, "medium": 1, "hard": 2}
     base = target.name.split("-")[0]
     if base not in levels:
-        raise ValueError(f"no curriculum for scenario {target.name!r}: its name must start with one of "
-                         f"{sorted(levels)}")  # fmt: skip
+        raise ValueError(
+            f"no curriculum for scenario {target.name!r}: its name must start with one of {sorted(levels)}"
+        )
     cut = max(levels[base], 1)
     return (*stages[:cut], (stages[cut][0], target))

@@ -72,8 +72,18 @@ class OffPolicyConfig:
             value = getattr(self, field.name)
             if isinstance(value, float) and not math.isfinite(value):
                 raise ValueError(f"offpolicy.{field.name} must be finite, got {value}")
-        for name in ("replay_size", "replay_batch", "gradient_steps", "hidden", "policy_delay", "embed_dim",
-                     "latent_dim", "vae_batch", "vae_every", "lsc_samples"):  # fmt: skip
+        for name in (
+            "replay_size",
+            "replay_batch",
+            "gradient_steps",
+            "hidden",
+            "policy_delay",
+            "embed_dim",
+            "latent_dim",
+            "vae_batch",
+            "vae_every",
+            "lsc_samples",
+        ):
             if getattr(self, name) < 1:
                 raise ValueError(f"offpolicy.{name} must be >= 1, got {getattr(self, name)}")
         for name in ("learning_starts", "vae_pretrain_steps"):

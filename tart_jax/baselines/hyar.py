@@ -170,8 +170,9 @@ def make(train: TrainConfig, offpolicy: OffPolicyConfig, spec: EnvSpec) -> commo
     weights = (offpolicy.dynamics_weight, offpolicy.parameter_weight, offpolicy.kl_weight)
     pretrain = offpolicy.vae_pretrain_steps
 
-    vae = rep.ConditionalVAE(num_options, embed_dim, latent_dim, continuous_dim, spec.dynamics_field.shape[0],
-                             offpolicy.hidden, **torso)  # fmt: skip
+    vae = rep.ConditionalVAE(
+        num_options, embed_dim, latent_dim, continuous_dim, spec.dynamics_field.shape[0], offpolicy.hidden, **torso
+    )
 
     def init(key: jax.Array, obs_example: common.Obs) -> HyARState:
         actor_key, critic_key, vae_key = jax.random.split(key, 3)
@@ -180,12 +181,19 @@ def make(train: TrainConfig, offpolicy: OffPolicyConfig, spec: EnvSpec) -> commo
         critic_params = critic.init(critic_key, obs, jnp.zeros((1, record_dim)))
         vae_params = vae.init(vae_key, obs, jnp.zeros(1, jnp.int32), jnp.zeros((1, continuous_dim)))
         return HyARState(
-            actor=actor_params, critic=critic_params, vae=vae_params, target_actor=actor_params,
-            target_critic=critic_params, actor_optimizer=actor_optimizer.init(actor_params),
-            critic_optimizer=critic_optimizer.init(critic_params), vae_optimizer=vae_optimizer.init(vae_params),
-            lsc_low=-jnp.ones(latent_dim), lsc_high=jnp.ones(latent_dim), dynamics_loss=jnp.float32(0.0),
+            actor=actor_params,
+            critic=critic_params,
+            vae=vae_params,
+            target_actor=actor_params,
+            target_critic=critic_params,
+            actor_optimizer=actor_optimizer.init(actor_params),
+            critic_optimizer=critic_optimizer.init(critic_params),
+            vae_optimizer=vae_optimizer.init(vae_params),
+            lsc_low=-jnp.ones(latent_dim),
+            lsc_high=jnp.ones(latent_dim),
+            dynamics_loss=jnp.float32(0.0),
             steps=jnp.int32(0),
-        )  # fmt: skip
+        )
 
     def decode(state: HyARState, vae, features, record, mask):
         """The env action of latent actions record (B, R): (option (B,), a_c (B, C))."""
@@ -250,12 +258,16 @@ def make(train: TrainConfig, offpolicy: OffPolicyConfig, spec: EnvSpec) -> commo
         table = vae.apply(state.vae, method=vae.table)
         latent = rep.to_latent(batch.record[:, embed_dim:], state.lsc_low, state.lsc_high)
         _, predicted = vae.apply(state.vae, features, table[batch.option], latent, method=vae.decode)
-        delta = rep.dynamics_target(observations.dynamics_features(spec, batch.obs),
-                                    observations.dynamics_features(spec, batch.next_obs))  # fmt: skip
+        delta = rep.dynamics_target(
+            observations.dynamics_features(spec, batch.obs), observations.dynamics_features(spec, batch.next_obs)
+        )
         error = jnp.mean((predicted - delta) ** 2, axis=-1)
         reencoded = represent(state, vae, features, batch.option, batch.continuous, latent_key)
-        embed_noise = jnp.clip(RELABEL_NOISE * jax.random.normal(noise_key, (error.shape[0], embed_dim)),
-                               -offpolicy.noise_clip, offpolicy.noise_clip)  # fmt: skip
+        embed_noise = jnp.clip(
+            RELABEL_NOISE * jax.random.normal(noise_key, (error.shape[0], embed_dim)),
+            -offpolicy.noise_clip,
+            offpolicy.noise_clip,
+        )
         mask = observations.action_mask(spec, batch.obs)
         record, stale_embedding, stale_latent = relabel_records(
             batch.record, batch.option, mask, table, error, state.dynamics_loss, reencoded, embed_noise
@@ -271,9 +283,16 @@ def make(train: TrainConfig, offpolicy: OffPolicyConfig, spec: EnvSpec) -> commo
         else:
             record, rates = batch.record, dict.fromkeys(RELABEL_METRICS, jnp.float32(0.0))
         next_action = actor.apply(state.target_actor, batch.next_obs)
-        target = td3_target(target_key, next_action, lambda a: critic.apply(state.target_critic, batch.next_obs, a),
-                            batch.reward, batch.terminated, train.gamma, offpolicy.policy_noise,
-                            offpolicy.noise_clip)  # fmt: skip
+        target = td3_target(
+            target_key,
+            next_action,
+            lambda a: critic.apply(state.target_critic, batch.next_obs, a),
+            batch.reward,
+            batch.terminated,
+            train.gamma,
+            offpolicy.policy_noise,
+            offpolicy.noise_clip,
+        )
         grad_fn = jax.value_and_grad(twin_critic_loss, has_aux=True)
         (critic_loss, q1), grads = grad_fn(state.critic, critic, batch.obs, record, target)
         updates, critic_opt_state = critic_optimizer.update(grads, state.critic_optimizer, state.critic)
@@ -285,17 +304,23 @@ def make(train: TrainConfig, offpolicy: OffPolicyConfig, spec: EnvSpec) -> commo
             updates, opt_state = actor_optimizer.update(grads, state.actor_optimizer, state.actor)
             actor_params = optax.apply_updates(state.actor, updates)
             return state._replace(
-                actor=actor_params, actor_optimizer=opt_state,
+                actor=actor_params,
+                actor_optimizer=opt_state,
                 target_actor=common.soft_update(state.target_actor, actor_params, offpolicy.tau_actor),
                 target_critic=common.soft_update(state.target_critic, state.critic, offpolicy.tau_critic),
-            ), loss  # fmt: skip
+            ), loss
 
         td3_steps = state.steps - pretrain + 1  # the reference's total_it, counted from 1
         state, actor_loss = jax.lax.cond(
             td3_steps % offpolicy.policy_delay == 0, delayed, lambda s: (s, jnp.float32(0.0)), state
         )
-        metrics = {"loss_critic": critic_loss, "loss_actor": actor_loss, "q_mean": jnp.mean(q1),
-                   "target_mean": jnp.mean(target), **rates}  # fmt: skip
+        metrics = {
+            "loss_critic": critic_loss,
+            "loss_actor": actor_loss,
+            "q_mean": jnp.mean(q1),
+            "target_mean": jnp.mean(target),
+            **rates,
+        }
         return state, metrics
 
     def update(state: HyARState, buffer: replay.ReplayBuffer, key: jax.Array) -> tuple[HyARState, dict]:
@@ -310,10 +335,13 @@ def make(train: TrainConfig, offpolicy: OffPolicyConfig, spec: EnvSpec) -> commo
         state, td3_metrics = jax.lax.cond(warm, lambda s, b, k: (s, td3_zeros), td3_step, state, buffer, td3_key)
         metrics = {
             "loss_total": vae_metrics["loss_vae"] + td3_metrics["loss_critic"] + td3_metrics["loss_actor"],
-            **vae_metrics, **td3_metrics,
-            "vae_trained": train_vae * 1.0, "td3_trained": (~warm) * 1.0,
-            "lsc_width": jnp.mean(state.lsc_high - state.lsc_low), "lsc_dynamics_loss": state.dynamics_loss,
-        }  # fmt: skip
+            **vae_metrics,
+            **td3_metrics,
+            "vae_trained": train_vae * 1.0,
+            "td3_trained": (~warm) * 1.0,
+            "lsc_width": jnp.mean(state.lsc_high - state.lsc_low),
+            "lsc_dynamics_loss": state.dynamics_loss,
+        }
         return state._replace(steps=state.steps + 1), metrics
 
     return common.Algorithm(

@@ -142,15 +142,22 @@ def reconstruct(params, vae: ConditionalVAE, batch: common.Transition, key: jax.
     delta = dynamics_target(
         observations.dynamics_features(vae.spec, batch.obs), observations.dynamics_features(vae.spec, batch.next_obs)
     )
-    return {"reconstruction": reconstruction, "predicted": predicted, "mean": mean, "log_std": log_std,
-            "latent": latent, "delta": delta}  # fmt: skip
+    return {
+        "reconstruction": reconstruction,
+        "predicted": predicted,
+        "mean": mean,
+        "log_std": log_std,
+        "latent": latent,
+        "delta": delta,
+    }
 
 
 def vae_loss(params, vae: ConditionalVAE, batch: common.Transition, key: jax.Array, weights):
     """Eq. (3) on a replay batch, z sampled; returns (L (), terms)."""
     out = reconstruct(params, vae, batch, key)
-    return vae_loss_terms(out["reconstruction"], out["predicted"], out["mean"], out["log_std"], batch.continuous,
-                          out["delta"], weights)  # fmt: skip
+    return vae_loss_terms(
+        out["reconstruction"], out["predicted"], out["mean"], out["log_std"], batch.continuous, out["delta"], weights
+    )
 
 
 def lsc_box(latents: jax.Array, percentile: float) -> tuple[jax.Array, jax.Array]:

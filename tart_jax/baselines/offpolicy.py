@@ -56,15 +56,17 @@ class OffPolicyParts(NamedTuple):
     learn: Callable  # (state, stats (T, B)) -> (state, metrics): gradient steps, the update's metrics and count
 
 
-def make_train(algorithm: Algorithm, train_config: TrainConfig, config: OffPolicyConfig, env, env_params,
-               total_steps: int):  # fmt: skip
+def make_train(
+    algorithm: Algorithm, train_config: TrainConfig, config: OffPolicyConfig, env, env_params, total_steps: int
+):
     """(init, update_chunk) of `algorithm` on `env`; see the module docstring. Shapes per seed."""
     parts = make_parts(algorithm, train_config, config, env, env_params, total_steps)
     return parts.init, parts.update_chunk
 
 
-def make_parts(algorithm: Algorithm, train_config: TrainConfig, config: OffPolicyConfig, env, env_params,
-               total_steps: int) -> OffPolicyParts:  # fmt: skip
+def make_parts(
+    algorithm: Algorithm, train_config: TrainConfig, config: OffPolicyConfig, env, env_params, total_steps: int
+) -> OffPolicyParts:
     """Every piece of the loop of `algorithm` on `env` (validated first); env_params may be None for a host env."""
     config.validate()
     num_envs, rollout_steps = train_config.num_envs, train_config.rollout_steps
@@ -89,13 +91,18 @@ def make_parts(algorithm: Algorithm, train_config: TrainConfig, config: OffPolic
         one_obs = jax.tree.map(lambda x: x[0], obs)
         agent = algorithm.init(agent_key, one_obs)
         example = Transition(
-            obs=one_obs, option=jnp.int32(0), continuous=jnp.zeros(spec.continuous_dim, jnp.float32),
-            record=jnp.zeros(algorithm.record_dim, jnp.float32), reward=jnp.float32(0.0), next_obs=one_obs,
+            obs=one_obs,
+            option=jnp.int32(0),
+            continuous=jnp.zeros(spec.continuous_dim, jnp.float32),
+            record=jnp.zeros(algorithm.record_dim, jnp.float32),
+            reward=jnp.float32(0.0),
+            next_obs=one_obs,
             terminated=jnp.float32(0.0),
-        )  # fmt: skip
+        )
         buffer = replay.init(example, config.replay_size)
-        return OffPolicyState(agent, buffer, env_state, obs, key, jnp.int32(0), jnp.int32(0),
-                              jnp.zeros(num_envs, jnp.float32))  # fmt: skip
+        return OffPolicyState(
+            agent, buffer, env_state, obs, key, jnp.int32(0), jnp.int32(0), jnp.zeros(num_envs, jnp.float32)
+        )
 
     def init(key: jax.Array) -> OffPolicyState:
         agent_key, env_key, key = start(key)
@@ -113,9 +120,14 @@ def make_parts(algorithm: Algorithm, train_config: TrainConfig, config: OffPolic
         """The step's transition into the replay (the episode's last observation as next_obs where it ended),
         obs and the counters moved on; the stats the update's metrics read."""
         transition = Transition(
-            obs=state.obs, option=decision.option, continuous=decision.continuous, record=decision.record,
-            reward=reward.astype(jnp.float32), next_obs=info["final_obs"], terminated=terminated.astype(jnp.float32),
-        )  # fmt: skip
+            obs=state.obs,
+            option=decision.option,
+            continuous=decision.continuous,
+            record=decision.record,
+            reward=reward.astype(jnp.float32),
+            next_obs=info["final_obs"],
+            terminated=terminated.astype(jnp.float32),
+        )
         done = terminated | truncated
         returns = state.episode_return + reward
         stats = {
@@ -125,9 +137,11 @@ def make_parts(algorithm: Algorithm, train_config: TrainConfig, config: OffPolic
             "option": decision.option,
         }
         state = state.replace(
-            buffer=replay.add(state.buffer, transition), obs=obs, env_steps=state.env_steps + num_envs,
+            buffer=replay.add(state.buffer, transition),
+            obs=obs,
+            env_steps=state.env_steps + num_envs,
             episode_return=jnp.where(done, 0.0, returns),
-        )  # fmt: skip
+        )
         return state, stats
 
     def env_step(state: OffPolicyState, _):

@@ -109,8 +109,9 @@ def explore(key: jax.Array, action: jax.Array, num_options: int, epsilon: jax.Ar
     return jnp.clip(jnp.concatenate([scores, parameters], axis=-1), -1.0, 1.0)
 
 
-def critic_target(target_actor_params, target_critic_params, actor: Actor, critic: Critic, batch: common.Transition,
-                  gamma: float) -> jax.Array:  # fmt: skip
+def critic_target(
+    target_actor_params, target_critic_params, actor: Actor, critic: Critic, batch: common.Transition, gamma: float
+) -> jax.Array:
     """y (B,) = r + gamma (1 - terminated) Q'(s', mu'(s')) with both target networks, under stop-gradient (DDPG;
     mu'(s') goes to Q' unclipped, as in the reference)."""
     next_q = critic.apply(target_critic_params, batch.next_obs, actor.apply(target_actor_params, batch.next_obs))
@@ -140,8 +141,9 @@ class Networks(NamedTuple):
     critic_optimizer: optax.GradientTransformation
 
 
-def learn(state: PADDPGState, batch: common.Transition, networks: Networks, offpolicy: OffPolicyConfig,
-          gamma: float) -> tuple[PADDPGState, dict]:  # fmt: skip
+def learn(
+    state: PADDPGState, batch: common.Transition, networks: Networks, offpolicy: OffPolicyConfig, gamma: float
+) -> tuple[PADDPGState, dict]:
     """One PADDPG step on a sampled batch (leaves (B, ...)): critic, then actor, then both soft targets.
 
     Returns the new state and float32 scalar metrics (loss_total = critic + actor loss).

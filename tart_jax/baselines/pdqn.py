@@ -137,14 +137,20 @@ def parameter_loss(q_of, parameters: jax.Array) -> jax.Array:
     return common.inverted_actor_loss(lambda x: jnp.sum(q_of(x)), parameters)
 
 
-def make(train_config: TrainConfig, offpolicy_config: OffPolicyConfig, spec: EnvSpec, multipass: bool = False
-         ) -> common.Algorithm:  # fmt: skip
+def make(
+    train_config: TrainConfig, offpolicy_config: OffPolicyConfig, spec: EnvSpec, multipass: bool = False
+) -> common.Algorithm:
     """P-DQN (multipass False) or MP-DQN (True) as an `Algorithm` for the env's `spec`; record = all K parameter
     vectors (K * C)."""
     config = offpolicy_config
     num_options, continuous_dim = spec.num_options, spec.continuous_dim
-    torso = {"spec": spec, "channels": train_config.channels, "num_blocks": train_config.num_blocks,
-             "state_dim": train_config.state_dim, "hidden": config.hidden}  # fmt: skip
+    torso = {
+        "spec": spec,
+        "channels": train_config.channels,
+        "num_blocks": train_config.num_blocks,
+        "state_dim": train_config.state_dim,
+        "hidden": config.hidden,
+    }
     parameter_net = ParameterNetwork(**torso, num_options=num_options, continuous_dim=continuous_dim)
     q_net = QNetwork(**torso, multipass=multipass)
     q_optimizer = common.adam(config.critic_lr, config.max_grad_norm)
@@ -156,8 +162,9 @@ def make(train_config: TrainConfig, offpolicy_config: OffPolicyConfig, spec: Env
         x_key, q_key = jax.random.split(key)
         x_params = parameter_net.init(x_key, obs)
         q_params = q_net.init(q_key, obs, jnp.zeros((1, num_options, continuous_dim)))
-        return PDQNState(q_params, q_params, x_params, x_params, q_optimizer.init(q_params),
-                         x_optimizer.init(x_params), jnp.int32(0))  # fmt: skip
+        return PDQNState(
+            q_params, q_params, x_params, x_params, q_optimizer.init(q_params), x_optimizer.init(x_params), jnp.int32(0)
+        )
 
     def greedy_of(state: PDQNState, obs):
         """(option (B,), all parameters (B, K, C)): argmax over the allowed options of Q(s, x_theta(s))."""
@@ -213,8 +220,12 @@ def make(train_config: TrainConfig, offpolicy_config: OffPolicyConfig, spec: Env
             steps=state.steps + 1,
         )
         # loss_parameters is a surrogate: only its gradient means something (its value is -sg(dQ~) . x)
-        metrics = {"loss_total": loss_q + loss_x, "loss_q": loss_q, "loss_parameters": loss_x,
-                   "q_mean": jnp.mean(predicted)}  # fmt: skip
+        metrics = {
+            "loss_total": loss_q + loss_x,
+            "loss_q": loss_q,
+            "loss_parameters": loss_x,
+            "q_mean": jnp.mean(predicted),
+        }
         return state, metrics
 
     return common.Algorithm(init=init, act=act, greedy=greedy, update=update, record_dim=record_dim)

@@ -36,8 +36,9 @@ def test_elbo_terms_and_weighted_sum_match_numpy():
     predicted, delta = rng.uniform(-1, 1, (2, 5, 7))
     mean, log_std = rng.normal(size=(2, 5, 3))
     weights = (1.0, 2.0, 0.5)
-    total, terms = rep.vae_loss_terms(*map(jnp.asarray, (reconstruction, predicted, mean, log_std, continuous, delta)),
-                                      weights)  # fmt: skip
+    total, terms = rep.vae_loss_terms(
+        *map(jnp.asarray, (reconstruction, predicted, mean, log_std, continuous, delta)), weights
+    )
     kl = np.mean(-0.5 * (1 + 2 * log_std - mean**2 - np.exp(2 * log_std)))
     dynamics, parameter = np.mean((predicted - delta) ** 2), np.mean((reconstruction - continuous) ** 2)
     np.testing.assert_allclose(float(terms["loss_dynamics"]), dynamics, **TOLERANCE)
@@ -57,9 +58,13 @@ def test_dynamics_target_halves_the_change_of_the_vector_features():
 def numpy_vae(params):
     """The reference architecture in numpy from the module's parameters (features stand in for s)."""
     p = jax.tree.map(np.asarray, params["params"])
-    dense = lambda name, x, sub=None: x @ (p[name][sub] if sub else p[name])["kernel"] + (  # noqa: E731
-        p[name][sub] if sub else p[name])["bias"]  # fmt: skip
-    relu = lambda x: np.maximum(x, 0.0)  # noqa: E731
+
+    def dense(name, x, sub=None):
+        layer = p[name][sub] if sub else p[name]
+        return x @ layer["kernel"] + layer["bias"]
+
+    def relu(x):
+        return np.maximum(x, 0.0)
 
     def body(name, x):
         return relu(dense(name, relu(dense(name, x, "Dense_0")), "Dense_1"))
@@ -109,8 +114,9 @@ def test_td3_target_takes_the_min_of_twin_targets_at_the_smoothed_action():
     next_action = jnp.array([[0.95, -0.2, 0.0], [-0.99, 0.5, 0.3], [0.1, 0.1, -1.0]])
     w1, w2 = np.array([1.0, -2.0, 0.5]), np.array([-1.0, 0.5, 2.0])
     reward, terminated = jnp.array([1.0, -0.5, 0.2]), jnp.array([0.0, 1.0, 0.0])
-    target = hyar.td3_target(key, next_action, lambda a: (a @ w1, a @ w2), reward, terminated, gamma=0.9,
-                             policy_noise=0.3, noise_clip=0.2)  # fmt: skip
+    target = hyar.td3_target(
+        key, next_action, lambda a: (a @ w1, a @ w2), reward, terminated, gamma=0.9, policy_noise=0.3, noise_clip=0.2
+    )
     noise = np.clip(0.3 * np.asarray(jax.random.normal(key, next_action.shape)), -0.2, 0.2)
     smoothed = np.clip(np.asarray(next_action) + noise, -1.0, 1.0)
     expected = np.asarray(reward) + 0.9 * (1 - np.asarray(terminated)) * np.minimum(smoothed @ w1, smoothed @ w2)
@@ -145,9 +151,15 @@ def test_relabelling_rule_on_hand_cases():
     reencoded = np.array([[-0.5], [0.7], [1.5], [0.0]])
     noise = np.full((4, 2), 0.3)
     record, stale_embedding, stale_latent = hyar.relabel_records(
-        jnp.asarray(np.concatenate([embedding, latent], -1)), jnp.asarray(option), jnp.asarray(mask), table,
-        jnp.asarray(error), jnp.float32(0.1), jnp.asarray(reencoded), jnp.asarray(noise),
-    )  # fmt: skip
+        jnp.asarray(np.concatenate([embedding, latent], -1)),
+        jnp.asarray(option),
+        jnp.asarray(mask),
+        table,
+        jnp.asarray(error),
+        jnp.float32(0.1),
+        jnp.asarray(reencoded),
+        jnp.asarray(noise),
+    )
     # row 0 decodes to 0 (kept); row 1 to 0, not 1 (relabelled to e_1 + noise, clipped); row 2 decodes to 2 without
     # the mask but to 1 with it (kept); row 3 to 1 (kept)
     np.testing.assert_array_equal(np.asarray(stale_embedding), [False, True, False, False])
@@ -162,8 +174,15 @@ def test_relabelling_rule_on_hand_cases():
 # many times the env steps): a faster VAE, more learning steps per env step, and exploration annealed over most
 # of the run like the reference's sigma 1 -> 0.1 over its first 1000 episodes of TD3 (seeds 0-9 at this budget:
 # 8 of 10 reach >= 0.89; seeds 4 and 6 stop at ~0.6, the actor stuck on a wrong option in one context)
-BANDIT_OVERRIDES = {"vae_pretrain_steps": 500, "vae_lr": 1e-3, "lsc_samples": 1024, "gradient_steps": 16,
-                    "actor_lr": 1e-3, "critic_lr": 1e-3, "exploration_fraction": 0.8}  # fmt: skip
+BANDIT_OVERRIDES = {
+    "vae_pretrain_steps": 500,
+    "vae_lr": 1e-3,
+    "lsc_samples": 1024,
+    "gradient_steps": 16,
+    "actor_lr": 1e-3,
+    "critic_lr": 1e-3,
+    "exploration_fraction": 0.8,
+}
 # the scenario's schedule: a 2-step warm-up, a VAE step every 3rd learning step, the actor every 2nd
 PRETRAIN, VAE_EVERY, DELAY, UPDATES, ROWS = 2, 3, 2, 6, 256
 # HyAR's probe results spread most (a seed can leave the actor on a wrong option in one context): 4 of the 6
@@ -218,8 +237,16 @@ def scenario(trained, buffer, key):
     last, (states, metrics) = jax.lax.scan(learn, state, jax.random.split(update_key, UPDATES))
     warm = algorithm.act(state, obs, warm_key, jnp.float32(0.0))
     late = algorithm.act(last, obs, late_key, jnp.float32(1.0))
-    return {"first": state, "states": states, "metrics": metrics, "obs": obs, "last": last, "warm": warm,
-            "late": late, "greedy": algorithm.greedy(last, obs)}  # fmt: skip
+    return {
+        "first": state,
+        "states": states,
+        "metrics": metrics,
+        "obs": obs,
+        "last": last,
+        "warm": warm,
+        "late": late,
+        "greedy": algorithm.greedy(last, obs),
+    }
 
 
 @pytest.fixture(scope="module")
@@ -231,11 +258,21 @@ def run(learned):
 
 def test_vae_networks_match_a_numpy_forward_with_product_fusion_and_clamps(run):
     _, config = scheduled_algorithm()  # the learner's (trained) VAE: its parameters come with the scenario
-    torso = {"spec": probes.HybridBandit.spec, "channels": TINY_TRAIN["channels"], "num_blocks": 0,
-             "state_dim": TINY_TRAIN["state_dim"]}  # fmt: skip
-    vae = rep.ConditionalVAE(num_options=3, embed_dim=config.embed_dim, latent_dim=config.latent_dim,
-                             continuous_dim=2, vector_dim=len(probes.VECTOR_FEATURES), hidden=config.hidden,
-                             **torso)  # fmt: skip
+    torso = {
+        "spec": probes.HybridBandit.spec,
+        "channels": TINY_TRAIN["channels"],
+        "num_blocks": 0,
+        "state_dim": TINY_TRAIN["state_dim"],
+    }
+    vae = rep.ConditionalVAE(
+        num_options=3,
+        embed_dim=config.embed_dim,
+        latent_dim=config.latent_dim,
+        continuous_dim=2,
+        vector_dim=len(probes.VECTOR_FEATURES),
+        hidden=config.hidden,
+        **torso,
+    )
     params = run[1]["first"].vae
     embeddings = np.asarray(params["params"]["embeddings"])
     assert embeddings.shape == (3, config.embed_dim)
@@ -244,11 +281,17 @@ def test_vae_networks_match_a_numpy_forward_with_product_fusion_and_clamps(run):
     sizes = (TINY_TRAIN["state_dim"], config.embed_dim, 2, config.latent_dim)
     features, embedding, continuous, latent = (rng.normal(size=(4, d)).astype(np.float32) for d in sizes)
     encode, decode = numpy_vae(params)
-    for got, want in zip(vae.apply(params, features, embedding, continuous, method=vae.encode),
-                         encode(features, embedding, continuous), strict=True):  # fmt: skip
+    for got, want in zip(
+        vae.apply(params, features, embedding, continuous, method=vae.encode),
+        encode(features, embedding, continuous),
+        strict=True,
+    ):
         np.testing.assert_allclose(np.asarray(got), want, rtol=1e-4, atol=1e-5)
-    for got, want in zip(vae.apply(params, features, embedding, latent, method=vae.decode),
-                         decode(features, embedding, latent), strict=True):  # fmt: skip
+    for got, want in zip(
+        vae.apply(params, features, embedding, latent, method=vae.decode),
+        decode(features, embedding, latent),
+        strict=True,
+    ):
         np.testing.assert_allclose(np.asarray(got), want, rtol=1e-4, atol=1e-5)
 
     def with_bias(name, bias):

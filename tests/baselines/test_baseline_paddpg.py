@@ -204,9 +204,14 @@ def test_an_update_steps_critic_then_actor_on_the_new_critic_then_soft_targets_v
         LinearActor(), LinearCritic(), common.adam(config.actor_lr, 1e6), common.adam(config.critic_lr, 1e6)
     )
     state = paddpg.PADDPGState(
-        actor_params, critic_params, target_actor, target_critic,
-        networks.actor_optimizer.init(actor_params), networks.critic_optimizer.init(critic_params), jnp.int32(0),
-    )  # fmt: skip
+        actor_params,
+        critic_params,
+        target_actor,
+        target_critic,
+        networks.actor_optimizer.init(actor_params),
+        networks.critic_optimizer.init(critic_params),
+        jnp.int32(0),
+    )
     learn = jax.jit(jax.vmap(lambda st, b: paddpg.learn(st, b, networks, config, gamma=0.9)))
     two = jax.tree.map(lambda x: jnp.stack([x, x]), (state, batch))  # two seeds with the same inputs
     both, metrics = learn(*two)

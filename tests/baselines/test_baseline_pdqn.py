@@ -90,8 +90,15 @@ def test_q_loss_matches_numpy_with_masked_next_max():
     reward = rng.normal(size=B).astype(np.float32)
     terminated = np.array([0, 1, 0, 0, 1], np.float32)
     gamma = 0.9
-    batch = common.Transition({}, jnp.asarray(option), jnp.zeros((B, C)), jnp.asarray(record), jnp.asarray(reward),
-                              {"action_mask": jnp.asarray(mask)}, jnp.asarray(terminated))  # fmt: skip
+    batch = common.Transition(
+        {},
+        jnp.asarray(option),
+        jnp.zeros((B, C)),
+        jnp.asarray(record),
+        jnp.asarray(reward),
+        {"action_mask": jnp.asarray(mask)},
+        jnp.asarray(terminated),
+    )
 
     def q_of(parameters):  # a linear Q on the flat parameters
         return parameters.reshape(B, -1) @ weight + bias
@@ -269,8 +276,10 @@ def test_update_routing_targets_and_determinism():
     new, state = jax.device_get(new), jax.device_get(state)
     assert not tree_equal(new.x_params, state.x_params)
     # soft targets: target <- tau * online + (1 - tau) * target, from targets equal to the initial online nets
-    for target, online, old, tau in ((new.q_target, new.q_params, state.q_params, config.tau_critic),
-                                     (new.x_target, new.x_params, state.x_params, config.tau_actor)):  # fmt: skip
+    for target, online, old, tau in (
+        (new.q_target, new.q_params, state.q_params, config.tau_critic),
+        (new.x_target, new.x_params, state.x_params, config.tau_actor),
+    ):
         expected = jax.tree.map(lambda o, p, tau=tau: tau * o + (1 - tau) * p, online, old)
         jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7), target, expected)
 

@@ -65,14 +65,16 @@ def test_schedules_masks_targets_and_soft_updates():
     assert set(np.asarray(options).tolist()) == {0, 2}
     values = jnp.array([[0.0, 5.0, 1.0]])
     assert int(common.masked_argmax(values, mask[:1])[0]) == 2 and float(common.masked_max(values, mask[:1])[0]) == 1
-    target = common.clipped_double_q_target(jnp.array([1.0, 1.0]), jnp.array([0.0, 1.0]), jnp.array([3.0, 3.0]),
-                                            jnp.array([2.0, 9.0]), gamma=0.5)  # fmt: skip
+    target = common.clipped_double_q_target(
+        jnp.array([1.0, 1.0]), jnp.array([0.0, 1.0]), jnp.array([3.0, 3.0]), jnp.array([2.0, 9.0]), gamma=0.5
+    )
     np.testing.assert_allclose(np.asarray(target), [2.0, 1.0])
     mixed = common.soft_update({"w": jnp.zeros(2)}, {"w": jnp.ones(2)}, 0.1)
     np.testing.assert_allclose(np.asarray(mixed["w"]), [0.1, 0.1])
     parameters = jnp.arange(12.0).reshape(2, 3, 2)
-    np.testing.assert_array_equal(np.asarray(common.select_parameters(parameters, jnp.array([2, 0]))),
-                                  [[4.0, 5.0], [6.0, 7.0]])  # fmt: skip
+    np.testing.assert_array_equal(
+        np.asarray(common.select_parameters(parameters, jnp.array([2, 0]))), [[4.0, 5.0], [6.0, 7.0]]
+    )
 
 
 def counting_algorithm(record_dim=3, warmup_steps=0):
@@ -127,16 +129,18 @@ def test_loop_counts_steps_starts_updates_on_time_and_is_deterministic():
 def test_exploration_clock_starts_when_the_policy_first_acts():
     env, params = probes.make_hybrid_bandit()
     train = config_for("hppo", num_envs=8, rollout_steps=4, updates_per_chunk=5, channels=4, state_dim=16)
-    config = offpolicy_config_for("pdqn", replay_size=64, learning_starts=64, gradient_steps=3,
-                                  exploration_fraction=0.05)  # fmt: skip
+    config = offpolicy_config_for(
+        "pdqn", replay_size=64, learning_starts=64, gradient_steps=3, exploration_fraction=0.05
+    )
     # learning from update 2 (64 env steps); a 5-step warm-up takes updates 2 and 3 (3 calls each), so the
     # policy first acts in update 4, from env step 96; 5 % of 800 = 40 exploration steps
     assert offpolicy.exploration_start(5, config, 32) == 96
     assert offpolicy.exploration_start(0, config, 32) == 0
     assert offpolicy.exploration_start(6, dataclasses.replace(config, learning_starts=0), 32) == 64
     for warmup, explore_from, expected in ((5, 96, [0.0, 0.0, 0.0, 0.8, 1.0]), (0, 0, [0.8, 1.0, 1.0, 1.0, 1.0])):
-        init, update_chunk = offpolicy.make_train(counting_algorithm(warmup_steps=warmup), train, config, env,
-                                                  params, total_steps=800)  # fmt: skip
+        init, update_chunk = offpolicy.make_train(
+            counting_algorithm(warmup_steps=warmup), train, config, env, params, total_steps=800
+        )
         state, metrics = jax.jit(lambda key, f=update_chunk, i=init: f(i(key)))(jax.random.PRNGKey(0))
         np.testing.assert_allclose(np.asarray(metrics["exploration_progress"]), expected, rtol=1e-6)
         # the replay keeps the last 64 steps (env steps 96..159, 8 per step); each record is the progress act saw

@@ -27,9 +27,9 @@ def test_a_value_given_equal_to_the_presets_still_beats_the_algorithm():
     # a boolean's --no- form and --flag=value count as given
     no_nce = experiment.parse_args(["--preset=tiny", "--train.no-use-nce", "--train.num-envs=16"])
     assert not no_nce.train.use_nce and no_nce.train.use_vq and no_nce.train.num_envs == 16
-    assert config_layers.explicit_fields(experiment.ExperimentConfig, ["--seeds", "3", "--train.no-use-vq",
-                                                                       "--resume", "--name=x"]) == {
-        "seeds", "train.use_vq", "resume", "name"}  # fmt: skip
+    assert config_layers.explicit_fields(
+        experiment.ExperimentConfig, ["--seeds", "3", "--train.no-use-vq", "--resume", "--name=x"]
+    ) == {"seeds", "train.use_vq", "resume", "name"}
 
 
 @pytest.mark.timeout(60)

@@ -70,14 +70,20 @@ def test_every_relative_link_and_anchor_in_the_readme_and_docs_resolves():
             elif anchor and resolved.suffix == ".md" and anchor not in anchors(resolved):
                 broken.append(f"{page.relative_to(REPOSITORY)}: {target} (no such heading)")
     assert not broken, "\n".join(broken)
-    assert all(page.relative_to(REPOSITORY).as_posix() in linked_from_readme() for page in PAGES[1:]
-               if page.parent.name == "docs"), "a page of docs/ the README does not link"  # fmt: skip
+    assert all(
+        page.relative_to(REPOSITORY).as_posix() in linked_from_readme()
+        for page in PAGES[1:]
+        if page.parent.name == "docs"
+    ), "a page of docs/ the README does not link"
 
 
 def linked_from_readme() -> set[str]:
     readme = REPOSITORY / "README.md"
-    return {(readme.parent / unquote(t).partition("#")[0]).resolve().relative_to(REPOSITORY).as_posix()
-            for t in links(readme) if not re.match(r"[a-z]+:", t)}  # fmt: skip
+    return {
+        (readme.parent / unquote(t).partition("#")[0]).resolve().relative_to(REPOSITORY).as_posix()
+        for t in links(readme)
+        if not re.match(r"[a-z]+:", t)
+    }
 
 
 def readme_commands() -> list[str]:
@@ -93,10 +99,15 @@ def test_every_command_the_readme_lists_starts_and_prints_its_help():
     commands = readme_commands()
     assert len(commands) >= 8 and all(c.startswith("python ") for c in commands), commands
     started = {
-        command: subprocess.Popen([sys.executable, *shlex.split(command)[1:2 if "-m" not in command else 3], "--help"],
-                                  cwd=REPOSITORY, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        command: subprocess.Popen(
+            [sys.executable, *shlex.split(command)[1 : 2 if "-m" not in command else 3], "--help"],
+            cwd=REPOSITORY,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
         for command in commands
-    }  # fmt: skip
+    }
     failed = []
     for command, process in started.items():
         output, _ = process.communicate(timeout=240)

@@ -23,13 +23,30 @@ from sims.aircombat import scenarios  # noqa: E402
 pytestmark = pytest.mark.jsbsim
 
 OUTPUTS = (
-    "config.json", "curves.npz", "curves.csv", "eval.npz", "eval.csv", "final_metrics.npz", "final_metrics.csv",
-    "summary.json", "learning_curve.png", "replays/replays.json",
-)  # fmt: skip
+    "config.json",
+    "curves.npz",
+    "curves.csv",
+    "eval.npz",
+    "eval.csv",
+    "final_metrics.npz",
+    "final_metrics.csv",
+    "summary.json",
+    "learning_curve.png",
+    "replays/replays.json",
+)
 PAPER_METRICS = (
-    "success", "tte", "spe", "missiles_fired", "missiles_hit", "countermeasures_used", "countermeasures_effective",
-    "gun_kills", "option_share_1", "code_perplexity", "end_timeout",
-)  # fmt: skip
+    "success",
+    "tte",
+    "spe",
+    "missiles_fired",
+    "missiles_hit",
+    "countermeasures_used",
+    "countermeasures_effective",
+    "gun_kills",
+    "option_share_1",
+    "code_perplexity",
+    "end_timeout",
+)
 
 
 def run(out_dir, name: str, *args: str) -> dict:
@@ -87,12 +104,17 @@ def test_curriculum_stages_by_progress():
     config = preset_config("default", scenario="hard")
     schedule = experiment.stages(config, 10)
     assert [(first, scenario.name) for first, scenario in schedule] == [
-        (0, "curriculum-pursuit"), (3, "curriculum-neutral"), (7, "hard")]  # fmt: skip
+        (0, "curriculum-pursuit"),
+        (3, "curriculum-neutral"),
+        (7, "hard"),
+    ]
     names = [experiment.stage_at(schedule, chunk).name for chunk in (0, 2, 3, 6, 7, 9)]
     assert names == ["curriculum-pursuit"] * 2 + ["curriculum-neutral"] * 2 + ["hard"] * 2
     assert scenarios.curriculum_stage(0.5).name == "curriculum-neutral"
     assert [s.name for _, s in experiment.stages(preset_config("default", scenario="medium"), 10)] == [
-        "curriculum-pursuit", "medium"]  # fmt: skip
+        "curriculum-pursuit",
+        "medium",
+    ]
     flat = experiment.stages(preset_config("default", scenario="medium", curriculum=False), 10)
     assert [(first, scenario.name) for first, scenario in flat] == [(0, "medium")]
     short = experiment.stages(preset_config("tiny"), 3)
@@ -221,26 +243,46 @@ def test_tart_learns_to_win_faster_than_the_untrained_policy_on_a_short_easy(tmp
     +0.141; with a third seed, the earlier setting, untrained 0.719 0.875 0.922, trained 0.938 0.953 0.875, mean
     +0.083). Easy is nearly solved by chance, so the margin asked is small (0.03)."""
     config = preset_config(
-        "tiny", seeds=LEARNING_SEEDS, curriculum=False, max_steps=150, total_steps=24 * 1024, eval_every=12,
-        eval_episodes=LEARNING_EPISODES, test_episodes=LEARNING_EPISODES, replays_per_seed=0, out_dir=str(tmp_path),
-        name="learning", train={"num_envs": 8, "rollout_steps": 64, "updates_per_chunk": 2, "num_minibatches": 2,
-                                "hidden": 64, "state_dim": 64, "nce_envs": 4},
-    )  # fmt: skip
+        "tiny",
+        seeds=LEARNING_SEEDS,
+        curriculum=False,
+        max_steps=150,
+        total_steps=24 * 1024,
+        eval_every=12,
+        eval_episodes=LEARNING_EPISODES,
+        test_episodes=LEARNING_EPISODES,
+        replays_per_seed=0,
+        out_dir=str(tmp_path),
+        name="learning",
+        train={
+            "num_envs": 8,
+            "rollout_steps": 64,
+            "updates_per_chunk": 2,
+            "num_minibatches": 2,
+            "hidden": 64,
+            "state_dim": 64,
+            "nce_envs": 4,
+        },
+    )
     summary = experiment.run(config)
     trained = np.array(summary["test"]["success"]["per_seed"])
     resolved = experiment.resolve(config)
     total_envs = LEARNING_SEEDS * resolved.train.num_envs
-    host_env = experiment.StagedHostEnv(lambda s: experiment.make_host_env(s, total_envs, 0),
-                                        experiment.target_scenario(resolved))  # fmt: skip
+    host_env = experiment.StagedHostEnv(
+        lambda s: experiment.make_host_env(s, total_envs, 0), experiment.target_scenario(resolved)
+    )
     try:
         session = experiment.make_session(resolved, host_env)
         initial = session.init(seeds.seed_keys(resolved, None))
     finally:
         host_env.close()
-    with experiment.make_evaluation_env(experiment.target_scenario(resolved), LEARNING_SEEDS * LEARNING_EPISODES,
-                                        experiment.TEST_POOL, 0) as test_env:  # the test's own pool  # fmt: skip
-        untrained = [s["success"] for s in experiment.evaluate_seeds(
-            resolved, session, test_env, initial.params, LEARNING_EPISODES)[0]]  # fmt: skip
+    with experiment.make_evaluation_env(
+        experiment.target_scenario(resolved), LEARNING_SEEDS * LEARNING_EPISODES, experiment.TEST_POOL, 0
+    ) as test_env:  # the test's own pool
+        untrained = [
+            s["success"]
+            for s in experiment.evaluate_seeds(resolved, session, test_env, initial.params, LEARNING_EPISODES)[0]
+        ]
     message = f"untrained {np.round(untrained, 3).tolist()}, trained {trained.round(3).tolist()}"
     print(message)
     assert trained.mean() >= np.mean(untrained) + 0.03, message  # 2 of 64 episodes per seed above it
@@ -252,8 +294,9 @@ def test_experiments_modes_branches_the_tiny_run_by_replay(aircombat_tiny_run, t
     from experiments import modes
 
     out_dir, _, _ = aircombat_tiny_run
-    config = modes.ModesConfig(run=(out_dir / "reference",), states=2, max_branch_time=6, steps=4, samples=4,
-                               pictures=1, out_dir=tmp_path)  # fmt: skip
+    config = modes.ModesConfig(
+        run=(out_dir / "reference",), states=2, max_branch_time=6, steps=4, samples=4, pictures=1, out_dir=tmp_path
+    )
     (summary,) = modes.run(config)
     assert summary["domain"] == "aircombat" and summary["scenario"] == "easy" and summary["seeds"] == 2
     assert summary["mean"]["states"] == 2 and summary["settings"]["steps"] == 4

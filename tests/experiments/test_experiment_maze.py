@@ -28,9 +28,17 @@ from tart_jax import evaluate as evaluation
 from tart_jax import ppo
 
 OUTPUTS = (
-    "config.json", "curves.npz", "curves.csv", "eval.npz", "eval.csv", "final_metrics.npz", "final_metrics.csv",
-    "summary.json", "learning_curve.png", "heatmap.png",
-)  # fmt: skip
+    "config.json",
+    "curves.npz",
+    "curves.csv",
+    "eval.npz",
+    "eval.csv",
+    "final_metrics.npz",
+    "final_metrics.csv",
+    "summary.json",
+    "learning_curve.png",
+    "heatmap.png",
+)
 
 
 @pytest.fixture(scope="module")
@@ -211,8 +219,11 @@ def test_statistics_across_seeds():
 def test_statistics_across_seeds_skip_the_seeds_where_a_metric_is_undefined():
     """A NaN per-seed value (the optimality ratio of a seed without a success) leaves that seed out of that
     metric's statistics only, and "seeds" counts the ones used; the other metrics keep every seed."""
-    scores = {"success": np.array([0.0, 0.5, 1.0]), "optimality_ratio": np.array([np.nan, 2.0, 4.0]),
-              "blockage_resolution": np.full(3, np.nan)}  # fmt: skip
+    scores = {
+        "success": np.array([0.0, 0.5, 1.0]),
+        "optimality_ratio": np.array([np.nan, 2.0, 4.0]),
+        "blockage_resolution": np.full(3, np.nan),
+    }
     statistics = reporting.across_seeds(scores)
     assert list(statistics) == list(scores)
     assert np.isclose(statistics["success"]["mean"], 0.5) and "seeds" not in statistics["success"]
@@ -223,9 +234,14 @@ def test_statistics_across_seeds_skip_the_seeds_where_a_metric_is_undefined():
 
 @pytest.mark.timeout(60)
 def test_summaries_average_the_ratio_metrics_over_their_denominators():
-    episode = {"success": np.array([1, 0, 1, 1]), "optimality_ratio": np.array([1.0, 0.0, 2.0, 3.0]),
-               "penetrations_used": np.array([2, 0, 1, 1]), "useful_penetrations": np.array([1, 0, 0, 1]),
-               "boosts_used": np.zeros(4), "useful_boosts": np.zeros(4)}  # fmt: skip
+    episode = {
+        "success": np.array([1, 0, 1, 1]),
+        "optimality_ratio": np.array([1.0, 0.0, 2.0, 3.0]),
+        "penetrations_used": np.array([2, 0, 1, 1]),
+        "useful_penetrations": np.array([1, 0, 0, 1]),
+        "boosts_used": np.zeros(4),
+        "useful_boosts": np.zeros(4),
+    }
     summary = evaluation.summarize({"episode": episode, "option_counts": np.ones(3)})
     assert np.isclose(summary["optimality_ratio"], 2.0)  # over the 3 successes, not the 4 episodes
     assert np.isclose(summary["penetration_timing"], 0.5)  # 2 of 4 activations paid
@@ -278,10 +294,14 @@ def test_the_blockage_picture_draws_the_first_resolved_episode_or_nothing(tmp_pa
     agent[1, :, 2] = [[1, 1], [1, 2], [2, 2], [3, 2], [3, 3]]  # through the wall row 2 at step 2
     result = {
         "episode": {"resolved_blockages": np.zeros((2, 3), np.int32), "episode_length": np.full((2, 3), 4)},
-        "paths": {"agent": agent, "background": np.zeros((2, 5, 3, 1, 2), np.int32),
-                  "options_used": np.zeros((2, 5, 3, 2), np.int32), "goal": np.full((2, 3, 2), 3),
-                  "layout": np.ones((2, 3), np.int32)},
-    }  # fmt: skip
+        "paths": {
+            "agent": agent,
+            "background": np.zeros((2, 5, 3, 1, 2), np.int32),
+            "options_used": np.zeros((2, 5, 3, 2), np.int32),
+            "goal": np.full((2, 3, 2), 3),
+            "layout": np.ones((2, 3), np.int32),
+        },
+    }
     config = experiment.resolve(experiment.preset_config("tiny", difficulty="hard", name="picture"))
     assert experiment.render_resolved_blockage(tmp_path / "none.png", config, result, walls) is None
     assert not (tmp_path / "none.png").exists()

@@ -40,8 +40,9 @@ def test_a_branch_that_forces_nothing_continues_the_original_episode(untrained):
     num, start, steps = 4, 5, 6
     reset_keys, streams = branching.episode_keys(jax.random.PRNGKey(0), num)
     collect = jax.jit(branching.make_collect(train, env, params, num, start + steps, deterministic=False))
-    rollout = jax.jit(branching.make_rollout(train, env, params, steps, modes.record, deterministic=False),
-                      static_argnums=(3, 4))  # fmt: skip
+    rollout = jax.jit(
+        branching.make_rollout(train, env, params, steps, modes.record, deterministic=False), static_argnums=(3, 4)
+    )
     point = collect(agent_params, reset_keys, streams, jnp.full(num, start))
     branch = rollout(agent_params, point, branching.no_intervention(num), 0, 0)
     moved = 0
@@ -65,8 +66,9 @@ def test_forcing_a_code_changes_only_what_pi_c_and_v_c_receive(untrained):
     starts, key = jnp.ones(5, bool), jax.random.PRNGKey(2)
     own = ACT(agent, agent_params, obs, z_past, torso, starts, key, True)
     codes = jnp.array([3, 0, 7, 15, -1], jnp.int32)
-    forced = ACT(agent, agent_params, obs, z_past, torso, starts, key, True,
-                 tart.Intervention(jnp.full(5, -1, jnp.int32), codes))  # fmt: skip
+    forced = ACT(
+        agent, agent_params, obs, z_past, torso, starts, key, True, tart.Intervention(jnp.full(5, -1, jnp.int32), codes)
+    )
     for name in ("option", "log_prob_d", "z_window", "torso_state", "value_d"):
         np.testing.assert_array_equal(forced[name], own[name], err_msg=name)
     codebook = agent.apply(agent_params, method=tart.Agent.codes)
@@ -118,8 +120,14 @@ CPU = {"JAX_PLATFORMS": "cpu"}
 
 
 def python_m(module: str, args: list[str], environment: dict, timeout: float) -> subprocess.CompletedProcess:
-    done = subprocess.run([sys.executable, "-m", module, *args], cwd=REPOSITORY, capture_output=True, text=True,
-                          timeout=timeout, env=os.environ | environment)  # fmt: skip
+    done = subprocess.run(
+        [sys.executable, "-m", module, *args],
+        cwd=REPOSITORY,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env=os.environ | environment,
+    )
     assert done.returncode == 0, done.stderr[-3000:]
     return done
 

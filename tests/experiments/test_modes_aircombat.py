@@ -83,8 +83,10 @@ def test_branches_of_a_flight_state_and_forcing_nothing_continues_the_original(f
     np.testing.assert_allclose(state["frames"][0][-1]["ownship"]["position_m"], expected[:3], rtol=1e-6)
     # the sampled a_c at the branch step spread, the greedy code branches share the branch state's first frame
     assert np.std(state["samples"], axis=0).max() > 0
-    assert all(np.array_equal(f[0]["ownship"]["position_m"], state["frames"][0][0]["ownship"]["position_m"])
-               for f in state["frames"])  # fmt: skip
+    assert all(
+        np.array_equal(f[0]["ownship"]["position_m"], state["frames"][0][0]["ownship"]["position_m"])
+        for f in state["frames"]
+    )
     again = modes_aircombat.branch_state(flight, envs, SEED, 6, SETTINGS)
     for name in ("option_actions", "code_actions", "code_end", "floor_actions", "samples"):
         np.testing.assert_array_equal(again[name], state[name], err_msg=name)

@@ -19,8 +19,12 @@ def filled(template, seed: int = 0):
     shows)."""
     rng = np.random.default_rng(seed)
     leaves, treedef = jax.tree.flatten(template)
-    values = [(rng.integers(0, 1000, leaf.shape) if np.dtype(leaf.dtype).kind in "iub" else
-               rng.standard_normal(leaf.shape)).astype(leaf.dtype) for leaf in leaves]  # fmt: skip
+    values = [
+        (
+            rng.integers(0, 1000, leaf.shape) if np.dtype(leaf.dtype).kind in "iub" else rng.standard_normal(leaf.shape)
+        ).astype(leaf.dtype)
+        for leaf in leaves
+    ]
     return jax.tree.unflatten(treedef, values)
 
 
@@ -72,10 +76,15 @@ def test_a_checkpoint_of_the_flat_runner_state_restores_into_the_nested_one(stat
     progress = progress_of(state)
     # a checkpoint as Progress.save wrote it before: the state's leaves in the flat order, no "state_layout"
     tree = {
-        "chunk": np.asarray(3), "state": checkpointing.flatten(flat), "curves": progress.curves,
-        "evals": progress.evals, "eval_chunk": progress.eval_chunk, "best_params": checkpointing.flatten(state.params),
-        "best_score": progress.best_score, "best_chunk": progress.best_chunk,
-    }  # fmt: skip
+        "chunk": np.asarray(3),
+        "state": checkpointing.flatten(flat),
+        "curves": progress.curves,
+        "evals": progress.evals,
+        "eval_chunk": progress.eval_chunk,
+        "best_params": checkpointing.flatten(state.params),
+        "best_score": progress.best_score,
+        "best_chunk": progress.best_chunk,
+    }
     checkpointer = checkpointing.Checkpointer(tmp_path / "checkpoints")
     checkpointer.save(3, tree)
     restored_progress, restored = Progress.restore(checkpointer, template)

@@ -74,8 +74,10 @@ def test_the_same_sweep_as_ray_tasks_gives_the_same_numbers(sweep_smoke, tmp_pat
         ray.shutdown()
     assert set(result["cells"].values()) == {"finished"}
     for cell in CELLS:  # a killed, resumed cell on the local path, a straight run here: the same numbers
-        with np.load(sweep_smoke["directory"] / cell / "final_metrics.npz") as local, \
-                np.load(tmp_path / "runs" / "smoke" / cell / "final_metrics.npz") as remote:  # fmt: skip
+        with (
+            np.load(sweep_smoke["directory"] / cell / "final_metrics.npz") as local,
+            np.load(tmp_path / "runs" / "smoke" / cell / "final_metrics.npz") as remote,
+        ):
             assert set(local) == set(remote)
             for name in local:
                 np.testing.assert_array_equal(local[name], remote[name], err_msg=f"{cell} {name}")
@@ -109,8 +111,13 @@ def test_yaml_grids_dry_run_filters_and_the_command_line_layer(tmp_path, capsys)
         "preset: tiny\nseeds: 1\ncells:\n  - domain: maze\n    scenario: [easy, hard]\n    algo: [tart, pdqn]\n"
         "    set: {train: {num_envs: 16}}\n"
     )
-    config = sweep.SweepConfig(grid=str(write_grid(tmp_path, yaml_grid, "mine.yaml")), out_dir=str(tmp_path),
-                               seeds=3, algos=("tart",), dry_run=True)  # fmt: skip
+    config = sweep.SweepConfig(
+        grid=str(write_grid(tmp_path, yaml_grid, "mine.yaml")),
+        out_dir=str(tmp_path),
+        seeds=3,
+        algos=("tart",),
+        dry_run=True,
+    )
     result = sweep.run(config, run_cell=lambda cell: pytest.fail("a dry run ran a cell"))
     assert result["cells"] == {"maze-easy-tart": "pending", "maze-hard-tart": "pending"}
     cells = sweep.plan(config).cells
@@ -134,7 +141,8 @@ def test_the_built_in_suites_plan_table_one_the_ablations_and_the_smoke_grid(tmp
     assert [c.id for c in smoke.cells] == [c.id for c in grid.cells] == CELLS
     assert [c.config.name for c in smoke.cells] == [c.config.name for c in grid.cells]  # GRID is the smoke suite
     assert [dataclasses.replace(c.config, out_dir="") for c in smoke.cells] == [
-        dataclasses.replace(c.config, out_dir="") for c in grid.cells]  # fmt: skip
+        dataclasses.replace(c.config, out_dir="") for c in grid.cells
+    ]
 
 
 def test_the_best_is_bold_only_where_its_interval_lies_above_every_other():
@@ -156,8 +164,10 @@ def test_rliable_compares_tart_with_each_baseline_only_with_enough_seeds(tmp_pat
     level = {"tart": 0.9, "hppo": 0.5, "pdqn": 0.88}
 
     def result(algo, seeds):
-        return {"domain": "maze", "test": {"success": {"per_seed": (level[algo] + 0.01 * rng.standard_normal(seeds))
-                                                        .tolist()}}}  # fmt: skip
+        return {
+            "domain": "maze",
+            "test": {"success": {"per_seed": (level[algo] + 0.01 * rng.standard_normal(seeds)).tolist()}},
+        }
 
     results = {f"maze-{c.scenario}-{c.algo}": result(c.algo, 4) for c in cells}
     comparison = sweep_report.rliable_comparisons(results, "maze", cells, tmp_path)
@@ -169,6 +179,7 @@ def test_rliable_compares_tart_with_each_baseline_only_with_enough_seeds(tmp_pat
     assert comparison["runs"] == {"tart": 4, "hppo": 4, "pdqn": 4}
     results["maze-hard-hppo"] = result("hppo", 2)  # too few seeds: hppo left out, pdqn still compared
     assert set(sweep_report.rliable_comparisons(results, "maze", cells, tmp_path)["probability_of_improvement"]) == {
-        "pdqn"}  # fmt: skip
+        "pdqn"
+    }
     del results["maze-easy-tart"]
     assert "skipped" in sweep_report.rliable_comparisons(results, "maze", cells, tmp_path)

@@ -78,8 +78,7 @@ def marked() -> list:
 def split(config, items: list) -> list:
     """The items to run in the background (reordered to the end of `items`, in place), or [] where none should."""
     marked = [item for item in items if item.get_closest_marker(MARKER) is not None]
-    if (in_child() or os.environ.get(SWITCH) == "off" or config.option.usepdb or not marked
-            or len(marked) == len(items)):  # fmt: skip
+    if in_child() or os.environ.get(SWITCH) == "off" or config.option.usepdb or not marked or len(marked) == len(items):
         return []
     items[:] = [item for item in items if item not in marked] + marked
     return marked
@@ -123,14 +122,29 @@ def _timeout(item) -> float:
 
 def _run_child(arguments: list[str], reports: Path, niceness: int, timeout: float) -> dict:
     """Run pytest on `arguments` in a child; {node id: [report dicts]}, and under "" its exit and output tail."""
-    command = [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-o", "addopts=--strict-markers",
-               *arguments]  # fmt: skip
+    command = [
+        sys.executable,
+        "-m",
+        "pytest",
+        "-q",
+        "-p",
+        "no:cacheprovider",
+        "-o",
+        "addopts=--strict-markers",
+        *arguments,
+    ]
     environment = os.environ | {REPORTS: str(reports)}
     if _STOPPING.is_set():
         raise RuntimeError("the test session is ending: no background pytest starts")
     with tempfile.TemporaryFile("w+") as output:
-        process = subprocess.Popen(command, stdout=output, stderr=subprocess.STDOUT, env=environment, text=True,
-                                   preexec_fn=lambda: os.nice(niceness))  # fmt: skip
+        process = subprocess.Popen(
+            command,
+            stdout=output,
+            stderr=subprocess.STDOUT,
+            env=environment,
+            text=True,
+            preexec_fn=lambda: os.nice(niceness),
+        )
         _LIVE.add(process)
         try:
             code = process.wait(timeout=timeout)
@@ -169,20 +183,33 @@ def log_reports(item) -> None:
         result = {"": {"exit": f"{type(error).__name__}: {error}", "output": ""}}
     reports = result.get(item.nodeid, [])
     if not any(report["when"] == "teardown" for report in reports):  # the child died in or before the test
-        reports = [report for report in reports if report["when"] == "setup"] + [{
-            "when": "call", "outcome": "failed", "duration": 0.0, "sections": [],
-            "longrepr": f"the background pytest process did not finish {item.nodeid} (exit {result['']['exit']}); "
-                        f"its output ends:\n{result['']['output']}",
-        }]  # fmt: skip
+        reports = [report for report in reports if report["when"] == "setup"] + [
+            {
+                "when": "call",
+                "outcome": "failed",
+                "duration": 0.0,
+                "sections": [],
+                "longrepr": f"the background pytest process did not finish {item.nodeid} (exit {result['']['exit']}); "
+                f"its output ends:\n{result['']['output']}",
+            }
+        ]
     keywords = {name: 1 for name in item.keywords}
     for report in reports:
         longrepr = report["longrepr"]
         if report["outcome"] == "skipped" and isinstance(longrepr, list):
             longrepr = tuple(longrepr)
-        ihook.pytest_runtest_logreport(report=pytest.TestReport(
-            item.nodeid, item.location, keywords, report["outcome"], longrepr, report["when"],
-            sections=[tuple(section) for section in report["sections"]], duration=report["duration"],
-        ))  # fmt: skip
+        ihook.pytest_runtest_logreport(
+            report=pytest.TestReport(
+                item.nodeid,
+                item.location,
+                keywords,
+                report["outcome"],
+                longrepr,
+                report["when"],
+                sections=[tuple(section) for section in report["sections"]],
+                duration=report["duration"],
+            )
+        )
     ihook.pytest_runtest_logfinish(nodeid=item.nodeid, location=item.location)
 
 
@@ -194,7 +221,13 @@ def record(report) -> None:
     elif longrepr is not None:  # the crash line first: the short summary shows a text report's first line
         crash = getattr(getattr(longrepr, "reprcrash", None), "message", None)
         longrepr = (f"{crash.splitlines()[0]} (in the background pytest)\n" if crash else "") + report.longreprtext
-    line = {"nodeid": report.nodeid, "when": report.when, "outcome": report.outcome, "longrepr": longrepr,
-            "duration": report.duration, "sections": [list(section) for section in report.sections]}  # fmt: skip
+    line = {
+        "nodeid": report.nodeid,
+        "when": report.when,
+        "outcome": report.outcome,
+        "longrepr": longrepr,
+        "duration": report.duration,
+        "sections": [list(section) for section in report.sections],
+    }
     with open(os.environ[REPORTS], "a") as file:
         file.write(json.dumps(line) + "\n")

@@ -14,19 +14,26 @@ from tart_jax.config import config_for
 TINY_TRAIN = {"num_envs": 16, "rollout_steps": 4, "updates_per_chunk": 25, "channels": 4, "state_dim": 32}
 # probe budgets are 8k-16k env steps: explore over 30 % of them (5 % would end before learning starts) and take
 # 16 learning steps per 64 env steps (the references take one per env step)
-TINY_OFFPOLICY = {"hidden": 64, "replay_size": 4096, "learning_starts": 256, "gradient_steps": 16,
-                  "exploration_fraction": 0.3}  # fmt: skip
+TINY_OFFPOLICY = {
+    "hidden": 64,
+    "replay_size": 4096,
+    "learning_starts": 256,
+    "gradient_steps": 16,
+    "exploration_fraction": 0.3,
+}
 
 
-def train_and_evaluate(algo, env, env_params, total_steps, seed=0, train_overrides=None, offpolicy_overrides=None,
-                       eval_envs=256):  # fmt: skip
+def train_and_evaluate(
+    algo, env, env_params, total_steps, seed=0, train_overrides=None, offpolicy_overrides=None, eval_envs=256
+):
     """Train `algo` for about `total_steps` env steps at `seed`, then evaluate the greedy policy.
 
     Returns {"mean_return": mean greedy episode return (from info["episode_return"] where the env reports it,
     else nan), "success": mean greedy success, "metrics": training metrics (updates,), "state"}.
     """
-    result = train_and_evaluate_seeds(algo, env, env_params, total_steps, (seed,), train_overrides,
-                                      offpolicy_overrides, eval_envs)  # fmt: skip
+    result = train_and_evaluate_seeds(
+        algo, env, env_params, total_steps, (seed,), train_overrides, offpolicy_overrides, eval_envs
+    )
     return {
         "mean_return": float(result["mean_return"][0]),
         "success": float(result["success"][0]),
@@ -35,8 +42,9 @@ def train_and_evaluate(algo, env, env_params, total_steps, seed=0, train_overrid
     }
 
 
-def train_and_evaluate_seeds(algo, env, env_params, total_steps, seeds, train_overrides=None, offpolicy_overrides=None,
-                             eval_envs=256):  # fmt: skip
+def train_and_evaluate_seeds(
+    algo, env, env_params, total_steps, seeds, train_overrides=None, offpolicy_overrides=None, eval_envs=256
+):
     """`train_and_evaluate` for every seed of `seeds` at once (spread over the host devices): "mean_return" and
     "success" are (len(seeds),) numpy, "metrics" (len(seeds), updates), "state" has a leading seed axis. Seed s
     trains from PRNGKey(s) and is evaluated with PRNGKey(s + 1000)."""

@@ -44,8 +44,9 @@ class ExperimentRun:
 
     LIVE: set[ExperimentRun] = set()  # started and not yet finished or stopped (the session stops them at its end)
 
-    def __init__(self, args: list[str], run_dir: Path, devices: int = 2, module: str = "experiments.maze",
-                 niceness: int = 0):  # fmt: skip
+    def __init__(
+        self, args: list[str], run_dir: Path, devices: int = 2, module: str = "experiments.maze", niceness: int = 0
+    ):
         if STOPPING.is_set():
             raise RuntimeError("the test session is ending: no new run starts")
         environment = os.environ | {
@@ -55,9 +56,13 @@ class ExperimentRun:
         command = [sys.executable, "-m", module, *args, "--out-dir", str(run_dir.parent)]
         self.run_dir = run_dir
         self.process = subprocess.Popen(
-            [*command, "--name", run_dir.name], cwd=REPOSITORY, env=environment, stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE, text=True,
-        )  # fmt: skip
+            [*command, "--name", run_dir.name],
+            cwd=REPOSITORY,
+            env=environment,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
         ExperimentRun.LIVE.add(self)
         if niceness:  # a background run yields to the tests in the foreground (its children inherit it)
             with contextlib.suppress(OSError):
@@ -161,20 +166,32 @@ def _aircombat_algo_runs(out_dir: Path, niceness: int) -> dict:
     """{algo or "gru": finished run} of `python -m experiments.aircombat --preset tiny`: one seed of every algo other
     than TART (16 steps, a replay each), and TART with the GRU torso (32 steps), three at a time."""
     tiny = ["--preset", "tiny", "--seeds", "1"]
-    runs = {algo: ([*tiny, "--algo", algo, "--total-steps", "16", "--replays-per-seed", "1"],
-                   out_dir / algo / f"aircombat-easy-{algo}") for algo in AIRCOMBAT_ALGOS}  # fmt: skip
-    runs["gru"] = ([*tiny, "--total-steps", "32", "--train.torso", "gru", "--replays-per-seed", "0"],
-                   out_dir / "gru" / "aircombat-easy-tart")  # fmt: skip
-    return side_by_side({key: (args, run_dir, 1, "experiments.aircombat") for key, (args, run_dir) in runs.items()},
-                        timeout=1200, niceness=niceness)  # fmt: skip
+    runs = {
+        algo: (
+            [*tiny, "--algo", algo, "--total-steps", "16", "--replays-per-seed", "1"],
+            out_dir / algo / f"aircombat-easy-{algo}",
+        )
+        for algo in AIRCOMBAT_ALGOS
+    }
+    runs["gru"] = (
+        [*tiny, "--total-steps", "32", "--train.torso", "gru", "--replays-per-seed", "0"],
+        out_dir / "gru" / "aircombat-easy-tart",
+    )
+    return side_by_side(
+        {key: (args, run_dir, 1, "experiments.aircombat") for key, (args, run_dir) in runs.items()},
+        timeout=1200,
+        niceness=niceness,
+    )
 
 
 @background_run
 def _maze_offpolicy_runs(out_dir: Path, niceness: int) -> dict[str, Path]:
     from tart_jax.baselines import OFF_POLICY_ALGORITHMS
 
-    runs = {algo: ([*MAZE_TINY[:2], "--seeds", "1", "--algo", algo], out_dir / algo, 1, "experiments.maze")
-            for algo in OFF_POLICY_ALGORITHMS}  # fmt: skip
+    runs = {
+        algo: ([*MAZE_TINY[:2], "--seeds", "1", "--algo", algo], out_dir / algo, 1, "experiments.maze")
+        for algo in OFF_POLICY_ALGORITHMS
+    }
     return {algo: run.run_dir for algo, run in side_by_side(runs, len(runs), 1200, niceness).items()}
 
 

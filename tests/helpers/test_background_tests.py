@@ -39,8 +39,24 @@ def test_background_child_dies():
 @pytest.mark.timeout(600)
 def test_background_tests_report_pass_fail_skip_and_a_dead_child(tmp_path):
     (tmp_path / "test_generated.py").write_text(TESTS)
-    command = [sys.executable, "-m", "pytest", "-c", str(REPOSITORY / "pyproject.toml"), "--rootdir", str(tmp_path),
-               "-p", "conftest", "-p", "no:cacheprovider", "-o", "addopts=", "-v", "-rA", str(tmp_path)]  # fmt: skip
+    command = [
+        sys.executable,
+        "-m",
+        "pytest",
+        "-c",
+        str(REPOSITORY / "pyproject.toml"),
+        "--rootdir",
+        str(tmp_path),
+        "-p",
+        "conftest",
+        "-p",
+        "no:cacheprovider",
+        "-o",
+        "addopts=",
+        "-v",
+        "-rA",
+        str(tmp_path),
+    ]
     environment = os.environ | {"PYTHONPATH": str(REPOSITORY / "tests")}  # conftest.py as the plugin `conftest`
     done = subprocess.run(command, cwd=tmp_path, capture_output=True, text=True, timeout=590, env=environment)
     out = done.stdout

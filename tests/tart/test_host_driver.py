@@ -40,8 +40,9 @@ def test_host_driver_on_the_maze_gives_the_device_driver_metrics():
     for name, values in device_metrics.items():
         np.testing.assert_allclose(host_metrics[name], values, rtol=1e-4, atol=1e-5, err_msg=name)
     np.testing.assert_array_equal(host_metrics["episodes"], device_metrics["episodes"])
-    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5), learner.params,
-                 device_state.params)  # fmt: skip
+    jax.tree.map(
+        lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5), learner.params, device_state.params
+    )
 
 
 def test_a_restarted_env_is_cut_as_a_truncation_and_a_wrong_batch_is_named():
@@ -107,8 +108,7 @@ def test_offpolicy_host_driver_on_the_maze_gives_the_device_driver_metrics():
     assert float(history[-1]["learning"]) == 1.0 and int(state.env_steps) == int(device_state.env_steps) == 128
     for name, values in device_metrics.items():
         np.testing.assert_allclose(np.stack([m[name] for m in history]), values, rtol=1e-4, atol=1e-5, err_msg=name)
-    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5), state.params,
-                 device_state.params)  # fmt: skip
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5), state.params, device_state.params)
     np.testing.assert_array_equal(state.buffer.data.option, device_state.buffer.data.option)
     # resume: the replay, the learner and the counters are carried on, the env restarts
     resumed = host.resume(state)

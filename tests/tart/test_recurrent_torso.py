@@ -16,8 +16,18 @@ from tart_jax.config import config_for
 pytestmark = [pytest.mark.timeout(300), pytest.mark.background(seconds=92)]
 
 # 2-step episodes: the GRU restarts every other step, inside chunks and at chunk starts alike
-GRU = dict(num_envs=8, rollout_steps=12, updates_per_chunk=2, num_epochs=1, num_minibatches=2, warmup_updates=1,
-           torso="gru", gru_hidden=16, gru_chunk_len=4, history_len=2)  # fmt: skip
+GRU = dict(
+    num_envs=8,
+    rollout_steps=12,
+    updates_per_chunk=2,
+    num_epochs=1,
+    num_minibatches=2,
+    warmup_updates=1,
+    torso="gru",
+    gru_hidden=16,
+    gru_chunk_len=4,
+    history_len=2,
+)
 
 
 @pytest.fixture(scope="module", params=["tart", "hppo"])
@@ -41,9 +51,12 @@ def test_the_loss_reruns_the_gru_to_the_rollout_policy_and_values(probe_rollouts
         transition = data["transition"]
         z = agent.apply(params, transition.obs, method=tart.Agent.encode)
         values = lambda starts: agent.apply(  # noqa: E731
-            params, tart.torso_sequence(agent, params, z, transition.torso_state, starts), transition.option,
-            transition.code, method=tart.Agent.values,
-        )  # fmt: skip
+            params,
+            tart.torso_sequence(agent, params, z, transition.torso_state, starts),
+            transition.option,
+            transition.code,
+            method=tart.Agent.values,
+        )
         batch = jax.tree.map(lambda a: a[:, : config.envs_per_minibatch], data)
         _, (metrics, _) = parts.loss_fn(params, batch, jnp.float32(1.0), jax.random.PRNGKey(0))
         # without the restarts the same rerun gives other values (the check is not vacuous)
@@ -96,11 +109,13 @@ def test_without_a_gru_the_carried_state_is_empty():
     ("overrides", "message"),
     [
         ({"torso": "lstm"}, "torso must be one of ['mlp', 'gru'], got 'lstm'"),
-        ({"torso": "gru", "rollout_steps": 12, "gru_chunk_len": 8},
-         "rollout_steps = 12 is not divisible by gru_chunk_len = 8"),
+        (
+            {"torso": "gru", "rollout_steps": 12, "gru_chunk_len": 8},
+            "rollout_steps = 12 is not divisible by gru_chunk_len = 8",
+        ),
         ({"torso": "gru", "gru_hidden": 0}, "gru_hidden must be >= 1"),
     ],
-)  # fmt: skip
+)
 def test_bad_torso_settings_are_named(overrides, message):
     with pytest.raises(ValueError, match=message.replace("[", r"\[").replace("]", r"\]")):
         config_for("tart", **overrides)
@@ -114,8 +129,16 @@ def test_tart_with_the_gru_solves_the_two_step_probe():
     0.949 0.923 0.943 0.910 (threshold 0.8; at 30 updates, the earlier budget, 0.955 0.962 0.937 0.936 0.979
     0.968)."""
     env, params = probes.make_two_step_probe()
-    config = config_for("tart", num_envs=64, rollout_steps=16, updates_per_chunk=10, learning_rate=1e-3,
-                        history_len=2, torso="gru", gru_chunk_len=8)  # fmt: skip
+    config = config_for(
+        "tart",
+        num_envs=64,
+        rollout_steps=16,
+        updates_per_chunk=10,
+        learning_rate=1e-3,
+        history_len=2,
+        torso="gru",
+        gru_chunk_len=8,
+    )
     _, metrics = train_seeds(env, params, config, LEARNING_SEEDS, chunks=2)
     count, message = passing(metrics["episode_return"][:, -5:].mean(1), 0.8)
     assert count >= LEARNING_PASSES, message

@@ -33,9 +33,17 @@ VERSIONED = ("jax", "jaxlib", "numpy", "flax", "optax", "chex", "distrax")  # wh
 RTOL, ATOL = 2e-3, 2e-3
 CONFIG = dict(num_envs=16, rollout_steps=16, updates_per_chunk=4, num_epochs=2, num_minibatches=2, warmup_updates=1)
 METRICS = (
-    "loss_total", "loss_nce", "loss_vq", "loss_value", "entropy_discrete", "entropy_continuous",
-    "episode_return", "success_rate", "code_perplexity", "nce_accuracy",
-)  # fmt: skip
+    "loss_total",
+    "loss_nce",
+    "loss_vq",
+    "loss_value",
+    "entropy_discrete",
+    "entropy_continuous",
+    "episode_return",
+    "success_rate",
+    "code_perplexity",
+    "nce_accuracy",
+)
 
 
 def short_run() -> dict[str, list[float]]:
@@ -82,15 +90,22 @@ def test_short_run_matches_the_golden_metrics():
     record = json.loads(GOLDEN.read_text())
     problems = differences(record["metrics"], short_run())
     installed = installed_versions()
-    moved = [f"{name} {record['versions'].get(name)} -> {installed[name]}" for name in VERSIONED
-             if record["versions"].get(name) != installed[name]]  # fmt: skip
+    moved = [
+        f"{name} {record['versions'].get(name)} -> {installed[name]}"
+        for name in VERSIONED
+        if record["versions"].get(name) != installed[name]
+    ]
     assert not problems, (
         "the short TART run no longer reproduces tests/tart/golden/tart_easy_short.json "
-        f"(rtol={RTOL}, atol={ATOL}):\n" + "\n".join(problems)
-        + (f"\nInstalled versions differ from the golden file's: {', '.join(moved)} (install with -c constraints.txt)"
-           if moved else "\nSame versions as the golden file: the change is ours.")
+        f"(rtol={RTOL}, atol={ATOL}):\n"
+        + "\n".join(problems)
+        + (
+            f"\nInstalled versions differ from the golden file's: {', '.join(moved)} (install with -c constraints.txt)"
+            if moved
+            else "\nSame versions as the golden file: the change is ours."
+        )
         + "\nIf the change is intended, refresh it: python tests/tart/test_reproducibility.py --refresh"
-    )  # fmt: skip
+    )
 
 
 def test_the_golden_file_records_the_versions_constraints_txt_pins():
@@ -100,7 +115,9 @@ def test_the_golden_file_records_the_versions_constraints_txt_pins():
     stale = {name: (recorded[name], pins.get(name)) for name in VERSIONED if recorded[name] != pins.get(name)}
     assert not stale, f"golden (recorded, pinned) versions differ: {stale}; refresh the golden file with the pins"
     assert pinned_versions("jax==0.10.2\n# c\nTyping_Extensions==4.1 ; python_version>'3'\nfoo>=1\n") == {
-        "jax": "0.10.2", "typing-extensions": "4.1"}  # fmt: skip
+        "jax": "0.10.2",
+        "typing-extensions": "4.1",
+    }
 
 
 def test_the_comparison_reports_each_differing_metric():

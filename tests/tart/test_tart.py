@@ -12,7 +12,7 @@ from train_helpers import LEARNING_PASSES, LEARNING_SEEDS, passing, rollout_batc
 import envs_jax.maze as maze
 from envs_jax import probes
 from tart_jax import evaluate as evaluation
-from tart_jax import ppo, segments, tart
+from tart_jax import objective, ppo, representation, segments, tart
 from tart_jax.config import config_for
 
 pytestmark = [pytest.mark.timeout(300), pytest.mark.background(seconds=322)]
@@ -66,8 +66,9 @@ def memory_probe_results(algo: str) -> tuple[np.ndarray, np.ndarray]:
     # 64 codes: the step-3 contexts of the three c's must land on different codes while the contexts of every
     # other (step, c, a_d) take codes too; with the default 16 TART's return stayed at 0.27-0.53 (2 seeds)
     extra = {"num_codes": 64} if algo == "tart" else {}
-    config = config_for(algo, num_envs=64, rollout_steps=24, updates_per_chunk=10, learning_rate=1e-3,
-                        history_len=3, **extra)  # fmt: skip
+    config = config_for(
+        algo, num_envs=64, rollout_steps=24, updates_per_chunk=10, learning_rate=1e-3, history_len=3, **extra
+    )
     final, _ = train_seeds(env, params, config, MEMORY_SEEDS, chunks=10)
     mesh = seed_mesh(MEMORY_SEEDS)
     evaluate = mesh.map(evaluation.make_evaluate(config, env, params, 300), num_args=2)
@@ -135,8 +136,9 @@ def test_the_stored_code_and_log_probs_are_reproduced_by_the_loss(easy_rollouts)
     def recompute(params, data):
         transition = data["transition"]
         z_ext = agent.apply(params, data["obs_ext"], method=tart.Agent.encode)
-        windows, _ = segments.history_windows(z_ext[k - 1 :], transition.done, k, initial_history=z_ext[: k - 1],
-                                              initial_done=data["done_ext"][: k - 1])  # fmt: skip
+        windows, _ = segments.history_windows(
+            z_ext[k - 1 :], transition.done, k, initial_history=z_ext[: k - 1], initial_done=data["done_ext"][: k - 1]
+        )
         code, index = tart.select_code(agent, params, windows, transition.option)
         batch = jax.tree.map(lambda x: x[:, : config.envs_per_minibatch], data)
         _, (metrics, _) = parts.loss_fn(params, batch, jnp.float32(1.0), jax.random.PRNGKey(0))
@@ -157,7 +159,7 @@ def test_gradient_routing_of_the_fused_loss(easy_rollouts):
     @jax.jit  # the four gradients in one program (op by op they compiled some 300 small ones)
     def all_grads(params):
         def grads(terms):
-            loss_fn = ppo.make_loss_fn(config, parts.agent, terms)
+            loss_fn = objective.make_loss_fn(config, parts.agent, terms)
             return jax.grad(lambda p: loss_fn(p, batch, jnp.float32(1.0), jax.random.PRNGKey(0))[0])(params)
 
         return [grads(terms) for terms in term_sets]
@@ -196,7 +198,7 @@ def test_reversed_hard_negatives_enter_l_nce_and_keep_its_gradient_routing(easy_
     @jax.jit  # both losses in one program (op by op they compiled some 400 small ones)
     def both(params):
         def nce(config):
-            loss_fn = ppo.make_loss_fn(config, parts.agent.clone(config=config), ("nce",))
+            loss_fn = objective.make_loss_fn(config, parts.agent.clone(config=config), ("nce",))
             value = lambda p: loss_fn(p, batch, jnp.float32(1.0), jax.random.PRNGKey(0))  # noqa: E731
             (loss, (metrics, *_)), grads = jax.value_and_grad(value, has_aux=True)(params)
             return metrics["loss_nce"], grads
@@ -226,13 +228,15 @@ def test_warmup_fits_only_the_representation():
     for module in ("actor", "critic"):
         chex.assert_trees_all_equal(state.params["params"][module], after_warmup.params["params"][module])
     for module in ("context_projector", "future_projector", "phi"):
-        changed = jax.tree.map(lambda a, b: bool(jnp.any(a != b)), state.params["params"][module],
-                               after_warmup.params["params"][module])  # fmt: skip
+        changed = jax.tree.map(
+            lambda a, b: bool(jnp.any(a != b)), state.params["params"][module], after_warmup.params["params"][module]
+        )
         assert any(jax.tree.leaves(changed)), module
     after_main, metrics = update_chunk(after_warmup)
     assert float(metrics["warmup"][0]) == 0.0
-    changed = jax.tree.map(lambda a, b: bool(jnp.any(a != b)), after_warmup.params["params"]["actor"],
-                           after_main.params["params"]["actor"])  # fmt: skip
+    changed = jax.tree.map(
+        lambda a, b: bool(jnp.any(a != b)), after_warmup.params["params"]["actor"], after_main.params["params"]["actor"]
+    )
     assert any(jax.tree.leaves(changed))
 
 
@@ -256,8 +260,9 @@ def test_ablations_share_the_trainer_and_drop_their_parts(algo, present, absent)
     assert np.isfinite(metrics["loss_total"]).all()
 
 
-@pytest.mark.parametrize("algo, reads_option, reads_code", [("tart", True, True), ("tart-no-rep", True, False),
-                                                              ("hppo", False, False)])  # fmt: skip
+@pytest.mark.parametrize(
+    "algo, reads_option, reads_code", [("tart", True, True), ("tart-no-rep", True, False), ("hppo", False, False)]
+)
 def test_what_pi_c_and_v_c_are_conditioned_on(algo, reads_option, reads_code):
     """tart-no-rep: pi_c and V_c read the one-hot a_d and no code; H-PPO neither; TART both."""
     env, env_params = maze.make("easy")
@@ -268,10 +273,12 @@ def test_what_pi_c_and_v_c_are_conditioned_on(algo, reads_option, reads_code):
     z = jax.jit(lambda params, obs: agent.apply(params, obs, method=tart.Agent.encode))(params, obs)
     code_width = config.code_dim if reads_code else 0
     code = jax.random.normal(jax.random.key(2), (4, code_width))
-    outputs = jax.jit(lambda option, code: (  # jitted: op by op the check compiled some 160 small programs
-        *agent.apply(params, z, option, code, method=tart.Agent.continuous_params),
-        agent.apply(params, z, option, code, method=tart.Agent.values)[1],
-    ))  # fmt: skip
+    outputs = jax.jit(
+        lambda option, code: (  # jitted: op by op the check compiled some 160 small programs
+            *agent.apply(params, z, option, code, method=tart.Agent.continuous_params),
+            agent.apply(params, z, option, code, method=tart.Agent.values)[1],
+        )
+    )
     base = outputs(jnp.zeros(4, jnp.int32), code)
     other_option = outputs(jnp.full(4, 2, jnp.int32), code)
     assert any(not np.allclose(a, b) for a, b in zip(base, other_option, strict=True)) == reads_option
@@ -320,14 +327,15 @@ def test_grouped_info_nce_is_the_count_weighted_mean_of_per_block_info_nce():
             n = len(columns)
             positives = segments.segment_positive_mask(num_steps, n, ids[:, columns], valid[:, columns], 1)
             flat = segments.flatten_time_env
-            return losses.info_nce(flat(h[:, columns]), flat(p[:, columns]), w, 0.1, positives,
-                                   jnp.ravel(valid[:, columns]))  # fmt: skip
+            return losses.info_nce(
+                flat(h[:, columns]), flat(p[:, columns]), w, 0.1, positives, jnp.ravel(valid[:, columns])
+            )
 
         loss, aux = loss_of_columns()
         return float(loss), float(aux["num_valid"])
 
     def grouped(config):
-        return jax.jit(lambda: tart.grouped_info_nce(h, p, valid, ids, w, config, jax.random.PRNGKey(1)))()
+        return jax.jit(lambda: representation.grouped_info_nce(h, p, valid, ids, w, config, jax.random.PRNGKey(1)))()
 
     whole = config_for("tart", nce_envs=4, temperature=0.1)
     loss, aux = grouped(whole)

@@ -175,8 +175,9 @@ def test_a_background_agent_in_the_way_costs_the_blocked_penalty_a_wall_the_coll
     out = scripted(env, params, [(NOOP, RIGHT), (NOOP, DOWN), (BOOST, RIGHT)], background_targets=[[[0, 1]]] * 3)
     # the agent holds (0, 1); the wall (1, 0); the Boost's first sub-move is stopped by the agent, so no second
     assert [int(o[5]["blocked_moves"]) for o in out] == [1, 1, 2] and int(out[-1][5]["collisions"]) == 3
-    np.testing.assert_allclose([float(o[2]) for o in out], [-step - 0.3, -step - 0.1, -step - 0.3 - params.boost_cost],
-                               rtol=1e-6)  # fmt: skip
+    np.testing.assert_allclose(
+        [float(o[2]) for o in out], [-step - 0.3, -step - 0.1, -step - 0.3 - params.boost_cost], rtol=1e-6
+    )
     env, params = maze.from_ascii(["S.B.", "....", "...G"], blocked_penalty=0.3)  # Boost's second sub-move blocked
     out = scripted(env, params, [(BOOST, RIGHT)], background_targets=[[[0, 2]]])
     assert positions(out) == [(0, 1)] and int(out[0][1].collisions) == 1 == int(out[0][5]["blocked_moves"])

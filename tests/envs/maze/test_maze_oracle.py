@@ -107,9 +107,12 @@ def test_move_rules_equal_the_env_transition_on_random_states():
 
     _, template = env.reset(jax.random.key(0), params)
     states = jax.tree.map(lambda x: jnp.broadcast_to(x, (num, *x.shape)), template).replace(
-        layout=jnp.asarray(layout, jnp.int32), agent_pos=jnp.asarray(pos), goal=jnp.asarray(goal),
-        option_budget=jnp.asarray(budget), option_timer=jnp.asarray(timer),
-    )  # fmt: skip
+        layout=jnp.asarray(layout, jnp.int32),
+        agent_pos=jnp.asarray(pos),
+        goal=jnp.asarray(goal),
+        option_budget=jnp.asarray(budget),
+        option_timer=jnp.asarray(timer),
+    )
     step = jax.jit(jax.vmap(env.transition, in_axes=(None, 0, 0, None, None)))
     _, after, _, terminated, _, _ = step(
         jax.random.key(1), states, (option, HEADINGS[direction]), jnp.zeros((0, 2), jnp.int32), params
@@ -118,9 +121,16 @@ def test_move_rules_equal_the_env_transition_on_random_states():
     for lay in range(10):
         rows = layout == lay
         first, final, new_budget, new_timer = oracle.move_rules(
-            walls[lay], relocation[lay], pos[rows], budget[rows], timer[rows], option[rows], direction[rows], 2,
+            walls[lay],
+            relocation[lay],
+            pos[rows],
+            budget[rows],
+            timer[rows],
+            option[rows],
+            direction[rows],
+            2,
             goal=goal[rows],
-        )  # fmt: skip
+        )
         np.testing.assert_array_equal(final, np.asarray(after.agent_pos)[rows])
         np.testing.assert_array_equal(new_budget, np.asarray(after.option_budget)[rows])
         np.testing.assert_array_equal(new_timer, np.asarray(after.option_timer)[rows])

@@ -21,8 +21,17 @@ from sims.aircombat.scenarios import CURRICULUM, EASY, Geometry, curriculum_stag
 pytestmark = pytest.mark.jsbsim
 
 NEUTRAL = np.array([0.5, 0.5, 0.5, 0.5], np.float32)
-AIRCRAFT_KEYS = {"altitude_m", "roll_rad", "pitch_rad", "heading_rad", "airspeed_mps", "position_m",
-                 "missiles_left", "countermeasures_left", "alive"}  # fmt: skip
+AIRCRAFT_KEYS = {
+    "altitude_m",
+    "roll_rad",
+    "pitch_rad",
+    "heading_rad",
+    "airspeed_mps",
+    "position_m",
+    "missiles_left",
+    "countermeasures_left",
+    "alive",
+}
 
 
 def episode(env, seed, policy=None):

@@ -200,8 +200,9 @@ def test_air_combat_pool_matches_single_envs(num_workers):
 def test_recorded_envs_return_every_info_in_order(num_workers):
     """EnvPool.record: the picked envs' reset and step infos, as a single env gives them (auto-resets included)."""
     picked, rng = [1, 3], np.random.default_rng(0)
-    actions = [(rng.integers(0, 2, NUM_ENVS), rng.uniform(0, 1, (NUM_ENVS, 4)).astype(np.float32))
-               for _ in range(NUM_STEPS)]  # fmt: skip
+    actions = [
+        (rng.integers(0, 2, NUM_ENVS), rng.uniform(0, 1, (NUM_ENVS, 4)).astype(np.float32)) for _ in range(NUM_STEPS)
+    ]
     with EnvPool(ToyEnv, NUM_ENVS, num_workers=num_workers, seed=SEED, timeout_s=10.0) as pool:
         with pytest.raises(ValueError, match="record: env indices"):
             pool.record([NUM_ENVS])

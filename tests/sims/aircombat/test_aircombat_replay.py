@@ -228,9 +228,12 @@ def test_record_episode_stops_at_the_end_and_at_max_steps():
 
 def test_option_events_are_read_from_the_env_texts_and_marked_in_the_acmi(tmp_path):
     events = [
-        "ownship fired missile 3", "opponent defeated missile 3 with a countermeasure", "missile 3 of ownship missed",
-        "ownship shot down opponent with the gun", "mid-air collision",
-    ]  # fmt: skip
+        "ownship fired missile 3",
+        "opponent defeated missile 3 with a countermeasure",
+        "missile 3 of ownship missed",
+        "ownship shot down opponent with the gun",
+        "mid-air collision",
+    ]
     assert replay.option_events(events) == [("ownship", "missile"), ("opponent", "countermeasure"), ("ownship", "gun")]
     infos = [synthetic_info(step) for step in range(3)]
     infos[1]["events"] = events[:2]

@@ -97,10 +97,19 @@ def test_missile_is_lost_after_the_range_opens_for_five_seconds():
 
 def aircraft(position, velocity, roll=0.0, pitch=0.0, heading=0.0):
     return AircraftState(
-        position_m=np.array(position, float), velocity_mps=np.array(velocity, float), roll_rad=roll, pitch_rad=pitch,
-        heading_rad=heading, airspeed_mps=250.0, true_airspeed_mps=250.0, mach=0.8, rates_rps=np.zeros(3),
-        alpha_rad=0.0, load_g=np.array([0.0, 0.0, -1.0]), time_s=0.0,
-    )  # fmt: skip
+        position_m=np.array(position, float),
+        velocity_mps=np.array(velocity, float),
+        roll_rad=roll,
+        pitch_rad=pitch,
+        heading_rad=heading,
+        airspeed_mps=250.0,
+        true_airspeed_mps=250.0,
+        mach=0.8,
+        rates_rps=np.zeros(3),
+        alpha_rad=0.0,
+        load_g=np.array([0.0, 0.0, -1.0]),
+        time_s=0.0,
+    )
 
 
 def geometry(own, target):
@@ -119,9 +128,18 @@ def test_gun_envelope_is_measured_from_the_nose_not_the_velocity():
     assert rel.ao == pytest.approx(0.2, abs=1e-6) and gun_in_envelope(rel, cfg)
 
 
-@pytest.mark.parametrize("distance, angle_deg, inside", [(600, 0.0, True), (600, 0.9, True), (600, 1.2, False),
-                                                         (140, 0.0, False), (160, 0.0, True), (900, 0.0, True),
-                                                         (930, 0.0, False)])  # fmt: skip
+@pytest.mark.parametrize(
+    "distance, angle_deg, inside",
+    [
+        (600, 0.0, True),
+        (600, 0.9, True),
+        (600, 1.2, False),
+        (140, 0.0, False),
+        (160, 0.0, True),
+        (900, 0.0, True),
+        (930, 0.0, False),
+    ],
+)
 def test_gun_envelope_ranges_and_cone(distance, angle_deg, inside):
     own = aircraft([0, 0, 6000], [250, 0, 0])
     a = math.radians(angle_deg)
@@ -189,8 +207,9 @@ def test_gun_kills_after_the_configured_number_of_in_envelope_steps():
     cfg = WeaponsConfig(gun_damage_per_step=0.25)
     me, enemy = Arsenal.full(cfg), Arsenal.full(cfg)
     mask = np.array([True, False, True, False])
-    outcomes = [execute_option(GUN, mask, me, enemy, "ownship", np.zeros(3), np.zeros(3), None, 0.0, 0)
-                for _ in range(4)]  # fmt: skip
+    outcomes = [
+        execute_option(GUN, mask, me, enemy, "ownship", np.zeros(3), np.zeros(3), None, 0.0, 0) for _ in range(4)
+    ]
     assert [o.gun_kill for o in outcomes] == [False, False, False, True]
     assert me.gun_kills == 1 and enemy.health == 0.0
     with pytest.raises(ValueError, match="gun_damage_per_step"):

@@ -26,8 +26,19 @@ from tart_jax import evaluate, ppo
 from tart_jax.config import config_for
 from tart_jax.host_driver import make_host_train
 
-TINY = dict(num_envs=4, rollout_steps=8, num_epochs=1, num_minibatches=2, warmup_updates=1, state_dim=16,
-            hidden=16, code_dim=8, num_codes=4, action_embed_dim=4, nce_envs=2)  # fmt: skip
+TINY = dict(
+    num_envs=4,
+    rollout_steps=8,
+    num_epochs=1,
+    num_minibatches=2,
+    warmup_updates=1,
+    state_dim=16,
+    hidden=16,
+    code_dim=8,
+    num_codes=4,
+    action_embed_dim=4,
+    nce_envs=2,
+)
 
 
 @pytest.mark.timeout(120)
@@ -35,8 +46,9 @@ def test_the_pool_adapter_declares_its_spec_and_moves_the_mask_and_episodes_into
     with PoolHostEnv(EnvPool(functools.partial(ToyEnv, die=True), 4, num_workers=2, seed=7, timeout_s=30.0)) as env:
         spec = env.spec
         assert [(f.name, f.shape, f.kind) for f in spec.observation] == [
-            ("features", (3,), VECTOR), ("action_mask", (4,), MASK)
-        ]  # fmt: skip
+            ("features", (3,), VECTOR),
+            ("action_mask", (4,), MASK),
+        ]
         assert (spec.num_options, spec.continuous_dim) == (4, 4)
         assert spec.continuous_low == (0.0,) * 4 and spec.continuous_high == (1.0,) * 4
         obs = env.reset(np.zeros((4, 2), np.uint32))
@@ -113,10 +125,12 @@ def test_tart_trains_on_the_air_combat_pool_resumes_from_a_checkpoint_and_evalua
     # greedy evaluation on a separate pool seeded apart from training: one finished episode per env
     with make_evaluation_env(short_scenario(12), 2, num_workers=0) as eval_env:
         policy, memory = evaluate.tart_policy(config, eval_env, eval_env.num_envs)
-        result = evaluate.evaluate_on_host(policy, memory, eval_env, resumed.params, jax.random.PRNGKey(1),
-                                           num_codes=config.num_codes)  # fmt: skip
-        again = evaluate.evaluate_on_host(policy, memory, eval_env, resumed.params, jax.random.PRNGKey(1),
-                                          num_codes=config.num_codes)  # fmt: skip
+        result = evaluate.evaluate_on_host(
+            policy, memory, eval_env, resumed.params, jax.random.PRNGKey(1), num_codes=config.num_codes
+        )
+        again = evaluate.evaluate_on_host(
+            policy, memory, eval_env, resumed.params, jax.random.PRNGKey(1), num_codes=config.num_codes
+        )
     assert eval_env.pool.seed == evaluation_seed(0)
     assert result["episodes"] == again["episodes"]  # the same held-out episodes each time: deterministic
     assert len(result["episodes"]) == 2

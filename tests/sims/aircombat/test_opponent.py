@@ -27,7 +27,7 @@ from tart_jax import tart
 
 SPEC = EnvSpec(
     (ObsField("features", (OBS_DIM,), VECTOR), ObsField("action_mask", (4,), MASK)), 4, 4, (0.0,) * 4, (1.0,) * 4
-)  # fmt: skip  (the air-combat host env's spec)
+)  # (the air-combat host env's spec)
 
 
 def hppo_agent(algo: str = "hppo", hidden: int = 64):
@@ -78,8 +78,9 @@ def test_numpy_policy_equals_the_flax_policy():
     def heads(params, flax_obs):
         z = agent.apply(params, flax_obs, method=tart.Agent.encode)
         flax_logits = agent.apply(params, z, method=tart.Agent.discrete_logits)
-        return flax_logits, *agent.apply(params, z, jnp.zeros(256, jnp.int32), jnp.zeros((256, 0)),
-                                         method=tart.Agent.continuous_params)  # fmt: skip
+        return flax_logits, *agent.apply(
+            params, z, jnp.zeros(256, jnp.int32), jnp.zeros((256, 0)), method=tart.Agent.continuous_params
+        )
 
     flax_logits, flax_mean, flax_log_std = heads(params, flax_obs)
     np.testing.assert_allclose(logits[mask], np.asarray(flax_logits)[mask], rtol=1e-4, atol=1e-4)
@@ -89,9 +90,15 @@ def test_numpy_policy_equals_the_flax_policy():
     assert np.ptp(log_std) > 0.1 and np.ptp(mean) > 0.1  # the comparison is not between constants
     # the greedy decision equals tart.act's deterministic one (argmax a_d, the squashed mean a_c in [0, 1]^4)
     acted = jax.jit(tart.act, static_argnums=(0, 7))(
-        agent, params, flax_obs, jnp.zeros((256, agent.config.history_len - 1, 48)),
-        tart.initial_torso_state(agent.config, 256), jnp.ones(256, bool), jax.random.PRNGKey(0), True,
-    )  # fmt: skip
+        agent,
+        params,
+        flax_obs,
+        jnp.zeros((256, agent.config.history_len - 1, 48)),
+        tart.initial_torso_state(agent.config, 256),
+        jnp.ones(256, bool),
+        jax.random.PRNGKey(0),
+        True,
+    )
     greedy = [policy.act(o, m, None) for o, m in zip(obs, mask, strict=True)]
     np.testing.assert_array_equal([g[0] for g in greedy], np.asarray(acted["option"]))
     np.testing.assert_allclose(np.stack([g[1] for g in greedy]), acted["continuous"], rtol=1e-4, atol=1e-5)
@@ -113,8 +120,9 @@ def test_numpy_sampling_follows_the_policy_and_never_takes_a_masked_option():
     pre_tanh = np.arctanh(np.clip(2 * a_c - 1, -1 + 1e-6, 1 - 1e-6))
     invertible = np.abs(mean) < 3.0  # float32 tanh saturates beyond: a_c = 0 or 1 there, no median to compare
     assert invertible.any()
-    np.testing.assert_allclose(np.median(pre_tanh, axis=0)[invertible], mean[invertible],
-                               atol=0.1 + 0.1 * np.exp(log_std).max())  # fmt: skip
+    np.testing.assert_allclose(
+        np.median(pre_tanh, axis=0)[invertible], mean[invertible], atol=0.1 + 0.1 * np.exp(log_std).max()
+    )
 
 
 def test_export_refuses_an_actor_that_is_not_h_ppo():
@@ -245,9 +253,26 @@ def test_the_shipped_opponent_agrees_with_its_manifest():
 @pytest.mark.jsbsim
 @pytest.mark.timeout(600)
 def test_the_training_command_at_a_tiny_budget_writes_a_loadable_policy(tmp_path):
-    manifest = opponent.main(["--preset", "tiny", "--generations", "2", "--steps-per-generation", "48",
-                              "--num-envs", "2", "--test-episodes", "2", "--replays", "1", "--out-dir",
-                              str(tmp_path), "--num-workers", "0"])  # fmt: skip
+    manifest = opponent.main(
+        [
+            "--preset",
+            "tiny",
+            "--generations",
+            "2",
+            "--steps-per-generation",
+            "48",
+            "--num-envs",
+            "2",
+            "--test-episodes",
+            "2",
+            "--replays",
+            "1",
+            "--out-dir",
+            str(tmp_path),
+            "--num-workers",
+            "0",
+        ]
+    )
     root = tmp_path / "opponent"
     for name in ("gen1", "gen2", "learned_pursuer"):
         assert check_agreement(root / f"{name}.npz")["observation"]
