@@ -26,6 +26,7 @@ checkpoints/ (orbax, at every validation evaluation).
 
 from __future__ import annotations
 
+import functools
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -96,10 +97,24 @@ def build_trainer(config: ExperimentConfig, make_train: Callable = ppo.make_trai
                 config.train, env, split_params[split], config.eval_episodes, greedy, record_paths=record(split)
             )
 
-    evaluate = {split: mesh.map(make_evaluate(split), num_args=2) for split in ("val", "test")}
+    # one program for every split that records the same (its layouts are an argument, not constants of the
+    # program): the splits have the same shapes, and compiling an evaluation costs ~6 s on 2 cores
+    programs = {
+        flag: mesh.map(make_evaluate(split), num_args=2, shared_args=1)
+        for split in ("val", "test")
+        for flag in [record(split)]
+    }
+    evaluate = {
+        split: functools.partial(call_with, programs[record(split)], split_params[split]) for split in ("val", "test")
+    }
     template = jax.eval_shape(jax.vmap(init), seeds.seed_keys(config, 0))
     walls = np.asarray(split_params["test"].walls)
     return Trainer(mesh, mesh.map(init), mesh.map(update_chunk), evaluate, template, walls)
+
+
+def call_with(program: Callable, env_params, params, keys):
+    """program(params, keys, env_params): one split's evaluation through the program shared by the splits."""
+    return program(params, keys, env_params)
 
 
 def evaluate_seeds(trainer: Trainer, split: str, params, keys: np.ndarray) -> tuple[list[dict], dict]:

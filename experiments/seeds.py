@@ -31,16 +31,17 @@ class SeedMesh:
         self.padded_seeds = -(-num_seeds // num_devices) * num_devices
         self.mesh = Mesh(np.array(jax.local_devices()[:num_devices]), ("seed",))
 
-    def map(self, function: Callable, num_args: int = 1) -> Callable:
-        """jit(shard_map(vmap(function))): every argument and output has the (padded) seed axis first.
+    def map(self, function: Callable, num_args: int = 1, shared_args: int = 0) -> Callable:
+        """jit(shard_map(vmap(function))): the first `num_args` arguments and every output have the (padded) seed
+        axis first; the `shared_args` after them are the same for every seed (replicated, not vmapped).
 
         check_vma=False: the seeds never communicate, and the check trips on the maze's zero-width arrays
         (no background agents: int32[B, 0, 2] loses its varying-axis type in the scan carry).
         """
         spec = PartitionSpec("seed")
-        mapped = jax.shard_map(
-            jax.vmap(function), mesh=self.mesh, in_specs=(spec,) * num_args, out_specs=spec, check_vma=False
-        )
+        in_specs = (spec,) * num_args + (PartitionSpec(),) * shared_args
+        vmapped = jax.vmap(function, in_axes=(0,) * num_args + (None,) * shared_args)
+        mapped = jax.shard_map(vmapped, mesh=self.mesh, in_specs=in_specs, out_specs=spec, check_vma=False)
         return jax.jit(mapped)
 
     def pad(self, tree):

@@ -54,7 +54,7 @@ def tart_memory(config: TrainConfig, num_envs: int):
 def make_policy_evaluate(
     policy, policy_carry, env, env_params, num_envs: int, num_codes: int = 0, record_paths: bool = False
 ):
-    """The evaluation protocol for any policy: evaluate(params, key) -> the dict of `make_evaluate`.
+    """The evaluation protocol for any policy: evaluate(params, key[, env_params]) -> the dict of `make_evaluate`.
 
     policy(params, obs (B, ...), carry, episode_start (B,) bool, key) -> (option (B,), a_c (B, C),
     code_index (B,) or None, carry): `carry` is the policy's own memory across steps (TART: the last K - 1
@@ -71,7 +71,11 @@ def make_policy_evaluate(
     step = jax.vmap(env.step, (0, 0, 0, None))
     step_env = jax.vmap(env.step_env, (0, 0, 0, None))
 
-    def evaluate(params, key: jax.Array) -> dict:
+    default_params = env_params
+
+    def evaluate(params, key: jax.Array, env_params=default_params) -> dict:
+        # env_params may be passed (same horizon and shapes: another split of the same difficulty), so that one
+        # compiled program evaluates every split; without it, the split given above
         reset_key, key = jax.random.split(key)
         obs, env_state = reset(jax.random.split(reset_key, num_envs), env_params)
         _, _, _, _, _, info_shape = jax.eval_shape(

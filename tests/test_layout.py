@@ -11,15 +11,20 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("envs_jax", "sims", "tart_jax", "experiments", "benchmarks")
-# what each top-level package may import of the project: the envs and simulators know no learner (a learner
-# reads them through envs_jax's spec), the learner knows no experiment
+# what each top-level package may import of the project: the envs and simulators know no learner, the learner
+# knows no experiment, and the learner and the simulators see the envs only through their spec (envs_jax.spec)
 ALLOWED = {
     "envs_jax": {"envs_jax"},
-    "sims": {"sims", "envs_jax"},
-    "tart_jax": {"tart_jax", "envs_jax"},
+    "sims": {"sims", "envs_jax.spec"},
+    "tart_jax": {"tart_jax", "envs_jax.spec"},
     "experiments": {"experiments", "tart_jax", "envs_jax", "sims"},
     "benchmarks": {"benchmarks", "experiments", "tart_jax", "envs_jax", "sims"},
 }
+
+
+def allowed(module: str, target: str) -> bool:
+    """Whether `module` may import `target` (a package in ALLOWED names all its modules, a module only itself)."""
+    return any(target == rule or target.startswith(rule + ".") for rule in ALLOWED[module.split(".")[0]])
 
 
 def project_modules() -> dict[str, Path]:
@@ -107,6 +112,6 @@ def test_each_layer_imports_only_the_layers_below_it():
         f"{module} imports {target}"
         for module, targets in graph.items()
         for target in targets
-        if target.split(".")[0] not in ALLOWED[module.split(".")[0]]
+        if not allowed(module, target)
     )
     assert wrong == []

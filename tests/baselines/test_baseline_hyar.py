@@ -195,7 +195,7 @@ def learned_seeds():
     """The tied bandit of the TART tests (an a_c ignoring a_d would be capped at 1/3), trained on every learning
     seed; the scenario below starts from seed 0's state."""
     env, params = probes.make_hybrid_bandit(decoy_value=1.0)
-    return train_and_evaluate_seeds("hyar", env, params, 8000, LEARNING_SEEDS, offpolicy_overrides=BANDIT_OVERRIDES)
+    return train_and_evaluate_seeds("hyar", env, params, 4000, LEARNING_SEEDS, offpolicy_overrides=BANDIT_OVERRIDES)
 
 
 @pytest.fixture(scope="module")
@@ -206,9 +206,10 @@ def learned(learned_seeds):
 @pytest.mark.learning
 @pytest.mark.timeout(600)
 def test_hyar_solves_the_hybrid_bandit(learned_seeds):
-    """Optimum 1.0, uniform random 0.043. Greedy return after 8000 env steps on a 2-core AMD EPYC: seeds 0-7
-    vmapped 0.927 0.920 0.919 0.950 0.985 0.819 0.911 0.885; seeds 0-5, one per host device, 0.943 0.922 0.935
-    0.885 0.986 0.809. (On the Intel Xeon of an earlier session seeds 4 and 6 of 0-9 stopped at ~0.6: hence k of n.)"""
+    """Optimum 1.0, uniform random 0.043. Greedy return after 4000 env steps, seeds 0-5, one per host device, 2-core
+    AMD EPYC (2026-12-21): 0.922 0.890 0.918 0.901 0.905 0.858 (threshold 0.8 for 4 of 6); the same seeds after 6000
+    steps 0.860 0.904 0.875 0.902 0.870 0.788 and after 8000 (the earlier budget) 0.943 0.922 0.935 0.885 0.986
+    0.809. (On the Intel Xeon of an earlier session seeds 4 and 6 of 0-9 stopped at ~0.6 at 8000: hence k of n.)"""
     count, message = passing(learned_seeds["mean_return"], 0.8)
     assert count >= HYAR_PASSES, message
 

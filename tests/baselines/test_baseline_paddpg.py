@@ -258,7 +258,8 @@ LEARNING = {"gradient_steps": 16, "exploration_fraction": 0.3}
 def test_solves_the_hybrid_bandit():
     """The tied bandit of the TART tests: every option pays at its own heading, so an a_c that ignored a_d would
     be capped at 1/3; random play returns 0.043. Greedy return after 8000 env steps, seeds 0-5, 2-core
-    AMD EPYC, one seed per host device: 0.997 0.996 0.994 0.985 0.972 0.989."""
+    AMD EPYC, one seed per host device: 0.997 0.996 0.994 0.985 0.972 0.989 (threshold 0.8; at 4000 steps,
+    2026-12-21, 0.997 0.924 0.791 0.945 0.897 0.908: seed 2 below it, so the budget stays)."""
     env, env_params = probes.make_hybrid_bandit(decoy_value=1.0)
     result = train_and_evaluate_seeds("paddpg", env, env_params, 8000, LEARNING_SEEDS, offpolicy_overrides=LEARNING)
     count, message = passing(result["mean_return"], 0.8)

@@ -290,12 +290,13 @@ def test_update_routing_targets_and_determinism():
 @pytest.mark.background(seconds=83)
 @pytest.mark.learning
 @pytest.mark.timeout(600)
-@pytest.mark.parametrize("algo, total_steps", [("pdqn", 16_000), ("mpdqn", 8000)])
+@pytest.mark.parametrize("algo, total_steps", [("pdqn", 16_000), ("mpdqn", 4000)])
 def test_solves_hybrid_bandit(algo, total_steps):
     """The tied bandit of the TART tests: an a_c ignoring a_d would be capped at 1/3; random 0.043, optimal 1.0.
     Greedy return, seeds 0-5, one per host device, 2-core AMD EPYC, threshold 0.8: P-DQN at 8000 env steps 0.878
     0.936 0.975 0.750 0.997 0.965 (seed 3 short of it, so its budget is 16,000: 0.870 0.887 0.988 0.875 0.967
-    0.969); MP-DQN at 8000 0.995 0.996 0.992 0.998 1.000 0.992 (at 16,000, the earlier budget, 0.999-1.000)."""
+    0.969); MP-DQN at 4000 (2026-12-21) 0.990 0.995 0.998 0.969 0.987 0.992 (at 8000, the earlier budget, 0.995
+    0.996 0.992 0.998 1.000 0.992)."""
     env, env_params = probes.make_hybrid_bandit(decoy_value=1.0)
     result = train_and_evaluate_seeds(algo, env, env_params, total_steps, LEARNING_SEEDS)
     count, message = passing(result["mean_return"], 0.8)

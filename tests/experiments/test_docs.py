@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 import re
+import runpy
 import shlex
 import subprocess
 import sys
@@ -95,21 +96,35 @@ def readme_commands() -> list[str]:
 
 @pytest.mark.e2e
 @pytest.mark.timeout(300)
-def test_every_command_the_readme_lists_starts_and_prints_its_help():
+def test_every_command_the_readme_lists_starts_and_prints_its_help(capsys, monkeypatch):
+    """`python -m module --help` runs in this process (`runpy`, as `python -m` runs it: the module as __main__),
+    which saves a JAX import per command; a script (`python path.py`) runs in a subprocess, from the root."""
     commands = readme_commands()
     assert len(commands) >= 8 and all(c.startswith("python ") for c in commands), commands
-    started = {
-        command: subprocess.Popen(
-            [sys.executable, *shlex.split(command)[1 : 2 if "-m" not in command else 3], "--help"],
-            cwd=REPOSITORY,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.STDOUT,
-            text=True,
-        )
-        for command in commands
-    }
+    monkeypatch.chdir(REPOSITORY)
+    scripts = {
+        command: subprocess.Popen([sys.executable, shlex.split(command)[1], "--help"], cwd=REPOSITORY,
+                                  stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        for command in commands if shlex.split(command)[1] != "-m"
+    }  # fmt: skip
     failed = []
-    for command, process in started.items():
+    for command in commands:
+        if command in scripts:
+            continue
+        module = shlex.split(command)[2]
+        monkeypatch.setattr(sys, "argv", [module, "--help"])
+        code = 0
+        try:
+            runpy.run_module(module, run_name="__main__", alter_sys=True)
+        except SystemExit as exit:
+            code = exit.code or 0
+        except Exception as error:  # noqa: BLE001 (named in the failure, with the others)
+            code = f"{type(error).__name__}: {error}"
+        output = capsys.readouterr()
+        output = output.out + output.err
+        if code != 0 or "usage" not in output.lower():
+            failed.append(f"{command}: exit {code}\n{output[-1500:]}")
+    for command, process in scripts.items():
         output, _ = process.communicate(timeout=240)
         if process.returncode != 0 or "usage" not in output.lower():
             failed.append(f"{command}: exit {process.returncode}\n{output[-1500:]}")

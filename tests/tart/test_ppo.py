@@ -73,7 +73,7 @@ def test_hppo_learns_the_easy_maze():
 
 
 def test_same_seed_same_metrics_and_seeds_vmap():
-    # the settings of test_tart.py's SMALL: the ablation test's H-PPO programs, served by the compilation cache
+    # the settings of test_tart.py's SMALL
     env, params = maze.make("easy")
     config = config_for(
         "hppo", num_envs=16, rollout_steps=8, updates_per_chunk=2, num_epochs=1, num_minibatches=2, warmup_updates=1

@@ -100,7 +100,7 @@ def test_gradients_reach_the_gru(probe_rollouts):
 def test_without_a_gru_the_carried_state_is_empty():
     env, params = probes.make_two_step_probe()
     config = config_for("tart", num_envs=4, rollout_steps=8, num_minibatches=2, nce_envs=2, history_len=2)
-    runner = jax.jit(ppo.make_parts(config, env, params).init)(jax.random.PRNGKey(0))
+    runner = jax.eval_shape(ppo.make_parts(config, env, params).init, jax.random.PRNGKey(0))  # shapes: no compile
     assert config.torso_width == 0 and runner.carry.torso_state.shape == (4, 0)
     assert "torso" not in runner.params["params"]
 

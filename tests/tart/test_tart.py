@@ -251,13 +251,18 @@ def test_warmup_fits_only_the_representation():
     ],
 )
 def test_ablations_share_the_trainer_and_drop_their_parts(algo, present, absent):
+    """Traced, not compiled (`jax.eval_shape`): the modules and the loss terms an ablation has are fixed when the
+    update is traced. That every ablation's losses stay finite in training is checked where they train: every
+    experiments.* run stops on a non-finite loss (the sweep's and the air-combat runs cover every algo)."""
     env, params = maze.make("easy")
     config = config_for(algo, **SMALL)
-    state, metrics = train(env, params, config)
+    init, update_chunk = ppo.make_train(config, env, params)
+    state = jax.eval_shape(init, jax.random.PRNGKey(0))
+    _, metrics = jax.eval_shape(update_chunk, state)
     modules = set(state.params["params"])
     assert present <= modules and not (absent & modules), modules
     assert ("loss_nce" in metrics) == config.use_nce and ("loss_vq" in metrics) == config.use_vq
-    assert np.isfinite(metrics["loss_total"]).all()
+    assert metrics["loss_total"].shape == (config.updates_per_chunk,)
 
 
 @pytest.mark.parametrize(
@@ -297,8 +302,8 @@ def test_masked_options_are_never_executed_in_training_rollouts(easy_rollouts):
 
 
 def test_same_seed_gives_bitwise_equal_tart_metrics():
-    """Two trainers built separately (the programs of the ablation test's TART: the session's compilation cache
-    serves them) give the same numbers bit for bit from the same seed, and others from another."""
+    """Two trainers built separately (the second is served by the session's compilation cache) give the same
+    numbers bit for bit from the same seed, and others from another."""
     env, params = maze.make("easy")
     config = config_for("tart", **SMALL)
     state_a, metrics_a = train(env, params, config, seed=7)
