@@ -44,10 +44,10 @@ from typing import NamedTuple
 import jax
 import numpy as np
 
-from experiments import checkpointing, config_layers, outputs, reporting, seeds
+from experiments import checkpointing, chunk_loop, config_layers, outputs, reporting, seeds
 from experiments.aircombat_config import PRESETS, AirCombatConfig, check_run_dir, preset_config, resolve
 from experiments.config_layers import ConfigError
-from experiments.progress import NonFiniteError, Progress, check_finite
+from experiments.progress import NonFiniteError, Progress
 from sims.aircombat import scenarios
 from sims.aircombat.env import END_CAUSES
 from sims.aircombat.host_env import make_evaluation_env, make_host_env
@@ -291,43 +291,33 @@ def train_chunks(
     began: float,
     fresh: bool,
 ) -> None:
-    """The host loop: chunks until the total, a progress line each, the curriculum's stage changes at chunk
-    boundaries, validation + checkpoint + training outputs every eval_every chunks and at the end.
+    """`chunk_loop.run_chunks` on the host driver: a chunk is `updates_per_chunk` host updates, after the
+    curriculum's stage change at its boundary; a validation plays the validation pool.
 
     The training env is reset (every context restarted) before a chunk that follows a checkpoint or a stage
     change, and before the first chunk of a resumed run (`fresh`): once, so both paths compute the same."""
-    run_dir = Path(config.out_dir) / config.name
-    chunk_steps, num_chunks = outputs.chunking(config)
-    session_chunks = 0
-    while progress.chunk < num_chunks:
-        chunk_began = time.perf_counter()
+    reset = [fresh]  # episodes end at every checkpoint (module docstring)
+
+    def run_chunk(state):
         if host_env.switch(stage_at(schedule, progress.chunk)):
             print(f"  curriculum: {host_env.scenario.name} from chunk {progress.chunk}")
-            fresh = True
-        if fresh:
-            state, fresh = session.resume(state), False
+            reset[0] = True
+        if reset[0]:
+            state, reset[0] = session.resume(state), False
         chunk = []
         for _ in range(config.train.updates_per_chunk):
             state, metrics = session.update(state)
             chunk.append(jax.device_get(metrics))
-        metrics = {name: np.stack([m[name] for m in chunk], axis=1) for name in chunk[0]}  # (S, U)
-        check_finite(metrics, progress.chunk * config.train.updates_per_chunk)
-        progress.add_chunk(metrics)
-        session_chunks += 1
-        seconds = time.perf_counter() - chunk_began
-        line = outputs.progress_line(progress, metrics, num_chunks, chunk_steps, seconds, time.perf_counter() - began)
-        print(line + (" (compiling)" if session_chunks == 1 else ""))
-        if progress.chunk % config.eval_every == 0 or progress.chunk == num_chunks:
-            host_state = jax.device_get(state)
-            summaries, _ = evaluate_seeds(config, session, val_env, host_state.params, config.eval_episodes)
-            better = progress.add_validation(summaries, host_state.params, time_metric="tte")
-            progress.save(checkpointer, host_state)
-            title = f"{config.name}: {config.algo} on {config.scenario}, {config.seeds} seeds"
-            policy = config_layers.evaluation_policy(config)
-            outputs.write_training_outputs(run_dir, config, progress, title, policy=f"{policy} policy")
-            marks = " ".join(f"{s['success']:.2f}{'*' if b else ''}" for s, b in zip(summaries, better, strict=True))
-            print(f"  val success per seed {marks} (* new best), checkpoint {progress.chunk}")
-            fresh = True  # episodes end at every checkpoint (module docstring)
+        return state, {name: np.stack([m[name] for m in chunk], axis=1) for name in chunk[0]}  # (S, U)
+
+    def validate(state):
+        host_state = jax.device_get(state)
+        summaries, _ = evaluate_seeds(config, session, val_env, host_state.params, config.eval_episodes)
+        reset[0] = True
+        return host_state, summaries
+
+    title = f"{config.name}: {config.algo} on {config.scenario}, {config.seeds} seeds"
+    chunk_loop.run_chunks(config, progress, checkpointer, state, run_chunk, validate, title, began, time_metric="tte")
 
 
 def pick_replays(episodes: list[dict], count: int) -> list[int]:

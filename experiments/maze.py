@@ -37,7 +37,7 @@ import numpy as np
 
 import envs_jax.maze as maze
 from envs_jax.maze import render
-from experiments import checkpointing, config_layers, outputs, seeds
+from experiments import checkpointing, chunk_loop, config_layers, outputs, seeds
 from experiments.maze_config import (
     PRESETS,
     ExperimentConfig,
@@ -45,7 +45,7 @@ from experiments.maze_config import (
     preset_config,
     resolve,
 )
-from experiments.progress import NonFiniteError, Progress, check_finite
+from experiments.progress import NonFiniteError, Progress
 from tart_jax import baselines, ppo
 from tart_jax import evaluate as evaluation
 from tart_jax.baselines import offpolicy
@@ -171,32 +171,22 @@ def train_chunks(
     state: ppo.RunnerState,
     began: float,
 ) -> None:
-    """The host loop: chunks until the total, a progress line each, validation + checkpoint + training outputs
-    every eval_every chunks and at the end. Updates `progress` in place; state has the padded seed axis."""
-    mesh, train, run_dir = trainer.mesh, config.train, Path(config.out_dir) / config.name
-    chunk_steps, num_chunks = outputs.chunking(config)
+    """`chunk_loop.run_chunks` on the device trainer: a chunk is one `update_chunk` of every seed, a validation
+    the "val" layouts. Updates `progress` in place; state has the padded seed axis."""
+    mesh = trainer.mesh
     val_keys = seeds.seed_keys(config, 1)
-    session_chunks = 0
-    while progress.chunk < num_chunks:
-        chunk_began = time.perf_counter()
+
+    def run_chunk(state):
         state, metrics = trainer.update_chunk(state)
-        metrics = mesh.unpad(metrics)
-        check_finite(metrics, progress.chunk * train.updates_per_chunk)
-        progress.add_chunk(metrics)
-        session_chunks += 1
-        seconds = time.perf_counter() - chunk_began
-        line = outputs.progress_line(progress, metrics, num_chunks, chunk_steps, seconds, time.perf_counter() - began)
-        print(line + (" (compiling)" if session_chunks == 1 else ""))
-        if progress.chunk % config.eval_every == 0 or progress.chunk == num_chunks:
-            host_state = mesh.unpad(state)
-            summaries, _ = evaluate_seeds(trainer, "val", host_state.params, val_keys)
-            better = progress.add_validation(summaries, host_state.params)
-            progress.save(checkpointer, host_state)
-            title = f"{config.name}: {config.algo} on {config.difficulty}, {config.seeds} seeds"
-            policy = f"{config_layers.evaluation_policy(config)} policy"
-            outputs.write_training_outputs(run_dir, config, progress, title, policy=policy)
-            marks = " ".join(f"{s['success']:.2f}{'*' if b else ''}" for s, b in zip(summaries, better, strict=True))
-            print(f"  val success per seed {marks} (* new best), checkpoint {progress.chunk}")
+        return state, mesh.unpad(metrics)
+
+    def validate(state):
+        host_state = mesh.unpad(state)
+        summaries, _ = evaluate_seeds(trainer, "val", host_state.params, val_keys)
+        return host_state, summaries
+
+    title = f"{config.name}: {config.algo} on {config.difficulty}, {config.seeds} seeds"
+    chunk_loop.run_chunks(config, progress, checkpointer, state, run_chunk, validate, title, began)
 
 
 def write_final_outputs(

@@ -46,7 +46,7 @@ import jax
 import numpy as np
 import tyro
 
-from experiments import aircombat, config_layers, reporting
+from experiments import aircombat, chunk_loop, config_layers, reporting
 from experiments.aircombat_config import AirCombatConfig, preset_config
 from experiments.config_layers import ConfigError
 from experiments.modes_aircombat import load_run
@@ -325,10 +325,16 @@ def run(config: OpponentConfig, argv: list[str] | None = None) -> dict:
     root = run_root(config)
     root.mkdir(parents=True, exist_ok=True)
     generations, manifests = [], []
+    generation_seconds = []
     for generation in range(1, config.generations + 1):
+        generation_began = time.perf_counter()
         path, manifest = train_generation(config, generation, list(generations))
         generations.append(path)
         manifests.append(manifest)
+        generation_seconds.append(time.perf_counter() - generation_began)
+        left = chunk_loop.format_seconds(chunk_loop.eta(generation_seconds, config.generations - generation))
+        elapsed = chunk_loop.format_seconds(time.perf_counter() - began)
+        print(f"generation {generation}/{config.generations} done: {elapsed} elapsed, ETA {left}")
     max_steps = manifests[-1]["aircombat_config"]["max_steps"] or scenarios.HARD.max_steps
     print(f"strength over {config.test_episodes} test seeds per pairing")
     strength = measure(config, generations, max_steps)

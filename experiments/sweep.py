@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import dataclasses
 import importlib
+import statistics
 import time
 import traceback
 from collections.abc import Callable
@@ -37,7 +38,7 @@ from typing import Literal
 
 import tyro
 
-from experiments import config_layers, reporting, sweep_plan, sweep_report
+from experiments import chunk_loop, config_layers, reporting, sweep_plan, sweep_report
 from experiments.config_layers import ConfigError
 from experiments.sweep_plan import Cell, Plan
 
@@ -111,13 +112,22 @@ def run(sweep: SweepConfig, run_cell: Callable[[Cell], dict] = run_cell) -> dict
         sweep_ray.run_cells(
             todo, sweep.ray_address, lambda cell, error: done(cell, error, began), sweep.cell_cpus, sweep.cell_gpus
         )
-    for cell in todo if sweep.ray_address is None else []:
+    local = todo if sweep.ray_address is None else []
+    sweep_began, cell_seconds = time.perf_counter(), []
+    for number, cell in enumerate(local):
+        timing = ""
+        if cell_seconds:  # elapsed, and an ETA from the cells this sweep ran so far (each compiles its own)
+            left = statistics.median(cell_seconds) * (len(local) - number)
+            elapsed = chunk_loop.format_seconds(time.perf_counter() - sweep_began)
+            timing = f"  ({elapsed} elapsed, ETA {chunk_loop.format_seconds(left)})"
         print(
             f"[{the_plan.cells.index(cell) + 1}/{len(the_plan.cells)}] {cell.id}: "
             + " ".join(sweep_plan.cell_state(cell)).rstrip()
+            + timing
         )
         began = time.perf_counter()
         done(cell, attempt(cell, run_cell), began)
+        cell_seconds.append(time.perf_counter() - began)
     states = write_state(the_plan)
     report = sweep_report.write_report(the_plan)
     failed = [cell for cell, state in states.items() if state == "failed"]

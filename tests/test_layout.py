@@ -115,3 +115,16 @@ def test_each_layer_imports_only_the_layers_below_it():
         if not allowed(module, target)
     )
     assert wrong == []
+
+
+def test_the_formatter_lays_out_every_line():
+    """No formatter-off markers (docs/development.md): `ruff format` decides every line's layout."""
+    markers = tuple("# fmt: " + word for word in ("skip", "off"))  # spelled apart, so this file holds neither
+    marked = [
+        f"{path.relative_to(ROOT)}:{number}"
+        for package in (*PACKAGES, "tests")
+        for path in sorted((ROOT / package).rglob("*.py"))
+        for number, line in enumerate(path.read_text().splitlines(), 1)
+        if any(marker in line for marker in markers)
+    ]
+    assert marked == []

@@ -103,10 +103,16 @@ def test_every_command_the_readme_lists_starts_and_prints_its_help(capsys, monke
     assert len(commands) >= 8 and all(c.startswith("python ") for c in commands), commands
     monkeypatch.chdir(REPOSITORY)
     scripts = {
-        command: subprocess.Popen([sys.executable, shlex.split(command)[1], "--help"], cwd=REPOSITORY,
-                                  stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-        for command in commands if shlex.split(command)[1] != "-m"
-    }  # fmt: skip
+        command: subprocess.Popen(
+            [sys.executable, shlex.split(command)[1], "--help"],
+            cwd=REPOSITORY,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
+        for command in commands
+        if shlex.split(command)[1] != "-m"
+    }
     failed = []
     for command in commands:
         if command in scripts:

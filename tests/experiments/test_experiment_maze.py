@@ -22,7 +22,7 @@ from runs import MAZE_TINY as TINY
 from runs import ExperimentRun
 
 import envs_jax.maze as maze
-from experiments import checkpointing, config_layers, reporting
+from experiments import checkpointing, config_layers, progress, reporting
 from experiments import maze as experiment
 from tart_jax import evaluate as evaluation
 from tart_jax import ppo
@@ -173,9 +173,9 @@ def test_algo_rule_presets_and_overrides():
 @pytest.mark.timeout(60)
 def test_check_finite_names_seeds_update_and_metric():
     metrics = {"loss_total": np.array([[0.1, 0.2], [0.3, np.nan]]), "loss_nce": np.full((2, 2), np.inf)}
-    experiment.check_finite({"loss_total": np.zeros((2, 2))}, first_update=0)
+    progress.check_finite({"loss_total": np.zeros((2, 2))}, first_update=0)
     with pytest.raises(experiment.NonFiniteError, match=r"loss_total is not finite for seed\(s\) \[1\] at update 12"):
-        experiment.check_finite(metrics, first_update=10)
+        progress.check_finite(metrics, first_update=10)
 
 
 @pytest.mark.e2e
