@@ -128,3 +128,15 @@ def test_the_formatter_lays_out_every_line():
         if any(marker in line for marker in markers)
     ]
     assert marked == []
+
+
+def test_no_module_is_over_400_lines():
+    """Small modules whose names say what they hold (docs/development.md): a module that grows past 400 lines is
+    split by what it holds."""
+    long = [
+        f"{path.relative_to(ROOT)}: {count}"
+        for package in (*PACKAGES, "tests")
+        for path in sorted((ROOT / package).rglob("*.py"))
+        if (count := len(path.read_text().splitlines())) > 400
+    ]
+    assert long == []

@@ -185,8 +185,7 @@ BANDIT_OVERRIDES = {
 }
 # the scenario's schedule: a 2-step warm-up, a VAE step every 3rd learning step, the actor every 2nd
 PRETRAIN, VAE_EVERY, DELAY, UPDATES, ROWS = 2, 3, 2, 6, 256
-# HyAR's probe results spread most (a seed can leave the actor on a wrong option in one context): 4 of the 6
-HYAR_PASSES = 4
+HYAR_PASSES = 4  # of the 6: HyAR's probe spreads most (a seed can keep a wrong option in one context)
 MASKS = np.array([[True, True, True], [True, True, False], [False, True, False], [True, False, True]])
 
 
@@ -206,10 +205,9 @@ def learned(learned_seeds):
 @pytest.mark.learning
 @pytest.mark.timeout(600)
 def test_hyar_solves_the_hybrid_bandit(learned_seeds):
-    """Optimum 1.0, uniform random 0.043. Greedy return after 4000 env steps, seeds 0-5, one per host device, 2-core
-    AMD EPYC (2026-12-21): 0.922 0.890 0.918 0.901 0.905 0.858 (threshold 0.8 for 4 of 6); the same seeds after 6000
-    steps 0.860 0.904 0.875 0.902 0.870 0.788 and after 8000 (the earlier budget) 0.943 0.922 0.935 0.885 0.986
-    0.809. (On the Intel Xeon of an earlier session seeds 4 and 6 of 0-9 stopped at ~0.6 at 8000: hence k of n.)"""
+    """Optimum 1.0, uniform random 0.043. Greedy return, seeds 0-5, 2-core AMD EPYC (2026-12-21), threshold 0.8
+    for 4 of 6: at 4000 env steps 0.922 0.890 0.918 0.901 0.905 0.858; 6000: 0.860 0.904 0.875 0.902 0.870 0.788;
+    8000 (the earlier budget): 0.943 0.922 0.935 0.885 0.986 0.809 (an Intel Xeon's seeds 4, 6 of 0-9: ~0.6)."""
     count, message = passing(learned_seeds["mean_return"], 0.8)
     assert count >= HYAR_PASSES, message
 
