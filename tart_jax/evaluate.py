@@ -167,7 +167,7 @@ def broadcast_rows(mask: jax.Array, x: jax.Array) -> jax.Array:
 # Metrics that are a ratio of two episode metrics' sums, added to a summary where the env reports both: the
 # maze's optimality ratio is TTG / oracle time averaged over the successful episodes (the env reports 0 for a
 # failed one), and option timing is the share of activations that paid. NaN where the denominator is 0 (no
-# success, no activation): undefined, not zero; `experiments.reporting.across_seeds` skips such seeds.
+# success, no activation): undefined, not zero; `experiments.harness.reporting.across_seeds` skips such seeds.
 RATIO_METRICS = {
     "optimality_ratio": ("optimality_ratio", "success"),
     "penetration_timing": ("useful_penetrations", "penetrations_used"),

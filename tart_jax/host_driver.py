@@ -19,7 +19,7 @@ auto-reset in the same step, info["final_obs"] the finished episodes' last obser
 whose worker was restarted is cut there as a truncation, which also resets its context. `keys` (N, 2) are the
 PRNG keys driver 1 would give each env at that step; an env with its own seeding may ignore them.
 
-Resume (checkpoints): the learner and the carry are saved (experiments.checkpointing flattens them); a host env
+Resume (checkpoints): the learner and the carry are saved (experiments.harness.checkpointing flattens them); a host env
 cannot be saved, so on resume `resume(carry)` resets it and starts every env's context afresh (its first
 observation, episode starts, no carried history). Training continues from the saved learner and key chain;
 the episodes in flight at the save are lost.

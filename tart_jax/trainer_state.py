@@ -61,7 +61,7 @@ class RolloutCarry:
     done_history: jax.Array  # (K - 1, B) bool their episode ends (True before the first rollout)
     key: jax.Array
     # (B, torso_width) the GRU state after the last step (width 0 without a GRU). Last, so that a checkpoint's
-    # leaf positions (experiments.checkpointing) are those of runs made before the GRU existed
+    # leaf positions (experiments.harness.checkpointing) are those of runs made before the GRU existed
     torso_state: jax.Array
 
 
@@ -79,7 +79,7 @@ class RunnerState:
         return self.learner.params
 
 
-# Checkpoints written before RunnerState was nested (experiments.progress reads both) hold its leaves in the
+# Checkpoints written before RunnerState was nested (experiments.harness.progress reads both) hold its leaves in the
 # order of the flat dataclass it was: these are its fields, in that order.
 FLAT_FIELDS = (
     "params",

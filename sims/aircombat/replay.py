@@ -128,7 +128,7 @@ def record_episode(env, policy: Callable, seed: int, max_steps: int | None = Non
 def atomic_write(path: str | Path, write: Callable) -> Path:
     """Call `write(binary_file)` on a temporary file beside `path`, then rename it onto `path`.
 
-    Readers never see half a file. (experiments/reporting.py has the same helper, but sims/ must not depend
+    Readers never see half a file. (experiments/harness/reporting.py has the same helper, but sims/ must not depend
     on the experiment entry points.)
     """
     path = Path(path)

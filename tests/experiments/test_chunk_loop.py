@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import pytest
 
-from experiments.chunk_loop import eta, format_seconds
+from experiments.harness.chunk_loop import eta, format_seconds
 
 
 @pytest.mark.parametrize(

@@ -9,9 +9,9 @@ import os
 import numpy as np
 import pytest
 
-from experiments import checkpointing, config_layers
 from experiments import maze as experiment
-from experiments.config_layers import ConfigError
+from experiments.harness import checkpointing, config_layers
+from experiments.harness.config_layers import ConfigError
 from tart_jax.config import TrainConfig
 
 

@@ -15,10 +15,13 @@ from runs import AIRCOMBAT_ALGOS  # noqa: E402
 from runs import AIRCOMBAT_TINY as TINY  # noqa: E402
 
 from experiments import aircombat as experiment  # noqa: E402
-from experiments import seeds  # noqa: E402
-from experiments.aircombat_config import preset_config  # noqa: E402
-from experiments.config_layers import ConfigError  # noqa: E402
+from experiments.aircombat import training  # noqa: E402 (where run looks up what the tests patch)
+from experiments.aircombat.config import preset_config  # noqa: E402
+from experiments.harness import seeds  # noqa: E402
+from experiments.harness.config_layers import ConfigError  # noqa: E402
 from sims.aircombat import scenarios  # noqa: E402
+from sims.aircombat.env import END_CAUSES  # noqa: E402
+from sims.aircombat.host_env import make_evaluation_env, make_host_env  # noqa: E402
 
 pytestmark = pytest.mark.jsbsim
 
@@ -66,7 +69,7 @@ def test_cli_writes_every_output_and_the_replays_parse(aircombat_tiny_run):
     for metric in PAPER_METRICS:
         assert len(summary["test"][metric]["per_seed"]) == 2, metric
     assert summary["test"]["tte"]["mean"] == 24.0 or summary["test"]["success"]["mean"] > 0  # 1800 -> 24 on failure
-    ends = sum(summary["test"][f"end_{cause}"]["mean"] for cause in experiment.END_CAUSES)
+    ends = sum(summary["test"][f"end_{cause}"]["mean"] for cause in END_CAUSES)
     assert ends == pytest.approx(1.0)
     final = np.load(run_dir / "final_metrics.npz")
     assert final["seed"].tolist() == [0, 1] and final["success"].shape == (2,)
@@ -178,8 +181,8 @@ def test_bad_input_fails_before_any_pool_starts(args, message, tmp_path, monkeyp
     def no_pool(*args, **kw):
         raise AssertionError("a pool was started before the config was checked")
 
-    monkeypatch.setattr(experiment, "make_host_env", no_pool)
-    monkeypatch.setattr(experiment, "make_evaluation_env", no_pool)
+    monkeypatch.setattr(training, "make_host_env", no_pool)
+    monkeypatch.setattr(training, "make_evaluation_env", no_pool)
     with pytest.raises(SystemExit) as exit_info:
         experiment.main([*TINY, "--out-dir", str(tmp_path), *args])
     assert exit_info.value.code == 2 and message in capsys.readouterr().err
@@ -216,7 +219,7 @@ def test_an_existing_run_needs_resume_and_a_nan_loss_stops_keeping_the_checkpoin
 
         return session._replace(update=update)
 
-    monkeypatch.setattr(experiment, "make_session", poisoned)
+    monkeypatch.setattr(training, "make_session", poisoned)
     with pytest.raises(SystemExit) as exit_info:
         run(tmp_path, "poisoned")
     assert exit_info.value.code == 1 and "loss_total is not finite" in capsys.readouterr().err
@@ -268,15 +271,13 @@ def test_tart_learns_to_win_faster_than_the_untrained_policy_on_a_short_easy(tmp
     trained = np.array(summary["test"]["success"]["per_seed"])
     resolved = experiment.resolve(config)
     total_envs = LEARNING_SEEDS * resolved.train.num_envs
-    host_env = experiment.StagedHostEnv(
-        lambda s: experiment.make_host_env(s, total_envs, 0), experiment.target_scenario(resolved)
-    )
+    host_env = experiment.StagedHostEnv(lambda s: make_host_env(s, total_envs, 0), experiment.target_scenario(resolved))
     try:
         session = experiment.make_session(resolved, host_env)
         initial = session.init(seeds.seed_keys(resolved, None))
     finally:
         host_env.close()
-    with experiment.make_evaluation_env(
+    with make_evaluation_env(
         experiment.target_scenario(resolved), LEARNING_SEEDS * LEARNING_EPISODES, experiment.TEST_POOL, 0
     ) as test_env:  # the test's own pool
         untrained = [

@@ -7,7 +7,7 @@ import json
 
 import pytest
 
-from experiments.maze_config import ConfigError, preset_config, resolve
+from experiments.maze.config import ConfigError, preset_config, resolve
 from tart_jax.baselines import OFF_POLICY_ALGORITHMS
 
 

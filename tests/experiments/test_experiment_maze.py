@@ -22,8 +22,9 @@ from runs import MAZE_TINY as TINY
 from runs import ExperimentRun
 
 import envs_jax.maze as maze
-from experiments import checkpointing, config_layers, progress, reporting
 from experiments import maze as experiment
+from experiments.harness import checkpointing, config_layers, progress, reporting
+from experiments.maze import training  # where run looks build_trainer up (the patch goes there)
 from tart_jax import evaluate as evaluation
 from tart_jax import ppo
 
@@ -123,7 +124,7 @@ def test_one_and_two_devices_give_the_same_curves(maze_tart_run, maze_one_device
 def run_main(args: list[str], monkeypatch, capsys) -> str:
     """main(args) in-process, expected to exit 2 before anything is compiled; returns stderr."""
     with monkeypatch.context() as patch:
-        patch.setattr(experiment, "build_trainer", lambda *_: pytest.fail("compiled despite bad input"))
+        patch.setattr(training, "build_trainer", lambda *_: pytest.fail("compiled despite bad input"))
         with pytest.raises(SystemExit) as exit_info:
             experiment.main(args)
     assert exit_info.value.code == 2
@@ -174,7 +175,7 @@ def test_algo_rule_presets_and_overrides():
 def test_check_finite_names_seeds_update_and_metric():
     metrics = {"loss_total": np.array([[0.1, 0.2], [0.3, np.nan]]), "loss_nce": np.full((2, 2), np.inf)}
     progress.check_finite({"loss_total": np.zeros((2, 2))}, first_update=0)
-    with pytest.raises(experiment.NonFiniteError, match=r"loss_total is not finite for seed\(s\) \[1\] at update 12"):
+    with pytest.raises(progress.NonFiniteError, match=r"loss_total is not finite for seed\(s\) \[1\] at update 12"):
         progress.check_finite(metrics, first_update=10)
 
 
@@ -193,7 +194,7 @@ def test_nan_loss_stops_and_keeps_the_last_good_checkpoint(tmp_path, capsys):
         return init, update_chunk_with_nan
 
     config = experiment.preset_config("tiny", seeds=1, total_steps=4 * 128, out_dir=str(tmp_path), name="nan")
-    with pytest.raises(experiment.NonFiniteError, match=r"loss_total is not finite for seed\(s\) \[0\] at update 5"):
+    with pytest.raises(progress.NonFiniteError, match=r"loss_total is not finite for seed\(s\) \[0\] at update 5"):
         experiment.run(config, make_train=poisoned_make_train)
     run_dir = tmp_path / "nan"
     assert checkpointing.Checkpointer(run_dir / "checkpoints").latest_step() == 2

@@ -18,9 +18,10 @@ import pytest
 from paths import REPOSITORY
 
 import envs_jax.maze as maze
-from experiments import modes, modes_metrics
-from experiments.config_layers import ConfigError
-from experiments.maze_config import preset_config, resolve
+from experiments import modes
+from experiments.harness.config_layers import ConfigError
+from experiments.maze.config import preset_config, resolve
+from experiments.modes import metrics as modes_metrics
 from tart_jax import branching, ppo, tart
 
 

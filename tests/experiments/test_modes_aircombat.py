@@ -12,9 +12,9 @@ import pytest
 
 pytest.importorskip("jsbsim")
 
-from experiments import modes_aircombat  # noqa: E402
 from experiments.aircombat import TEST_POOL  # noqa: E402
-from experiments.aircombat_config import preset_config, resolve  # noqa: E402
+from experiments.aircombat.config import preset_config, resolve  # noqa: E402
+from experiments.modes import aircombat as modes_aircombat  # noqa: E402
 from sims.aircombat import branches  # noqa: E402
 from sims.aircombat.env import AirCombatEnv  # noqa: E402
 from sims.aircombat.host_env import evaluation_seed, make_evaluation_env  # noqa: E402

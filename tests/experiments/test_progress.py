@@ -1,5 +1,5 @@
-"""Checkpoints of `experiments.progress`: the runner states of the PPO family round-trip, and checkpoints written
-before `RunnerState` was nested (its leaves in the flat order of `trainer_state.FLAT_FIELDS`) still restore."""
+"""Checkpoints of `experiments.harness.progress`: the runner states of the PPO family round-trip, and checkpoints
+written before `RunnerState` was nested (its leaves in the flat order of `trainer_state.FLAT_FIELDS`) still restore."""
 
 from __future__ import annotations
 
@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from envs_jax import probes
-from experiments import checkpointing
-from experiments.progress import Progress
+from experiments.harness import checkpointing
+from experiments.harness.progress import Progress
 from tart_jax import ppo, trainer_state
 from tart_jax.config import config_for
 

@@ -11,8 +11,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from experiments import sweep, sweep_plan, sweep_report
-from experiments.config_layers import ConfigError
+from experiments.harness.config_layers import ConfigError
+from experiments.sweep import plan as sweep_plan
+from experiments.sweep import report as sweep_report
+from experiments.sweep import runner as sweep
 
 GRID = """
 name = "tiny"

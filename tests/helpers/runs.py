@@ -235,7 +235,7 @@ def aircombat_tiny_run(tmp_path_factory):
     """(out_dir, summary, {"training": [...], "evaluation": [...]} scenarios of every pool built) of an
     uninterrupted tiny air-combat run named "reference"."""
     pytest.importorskip("jsbsim")
-    from experiments import aircombat as experiment
+    from experiments.aircombat import training as experiment  # where run looks up the pool makers patched here
 
     out_dir = tmp_path_factory.mktemp("aircombat")
     built = {"training": [], "evaluation": []}
@@ -257,8 +257,9 @@ def sweep_smoke(tmp_path_factory):
     """The smoke suite (2 x 2 tiny maze cells) run locally three times: with one cell failing and the third
     interrupted right after its first checkpoint, again without faults, and once more with everything finished;
     what ran and what it printed."""
-    from experiments import sweep, sweep_plan
-    from experiments.progress import Progress
+    from experiments.harness.progress import Progress
+    from experiments.sweep import plan as sweep_plan
+    from experiments.sweep import runner as sweep
 
     tmp_path = tmp_path_factory.mktemp("sweep-local")
     config = sweep.SweepConfig(suite="smoke", out_dir=str(tmp_path / "runs"))

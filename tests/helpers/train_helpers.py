@@ -12,7 +12,7 @@ from __future__ import annotations
 import jax
 import numpy as np
 
-from experiments.seeds import SeedMesh, available_devices
+from experiments.harness.seeds import SeedMesh, available_devices
 from tart_jax import ppo
 
 LEARNING_SEEDS = (0, 1, 2, 3, 4, 5)

@@ -19,7 +19,7 @@ from tart_jax.config import config_for
 def test_tart_learns_easy_and_generalizes_to_validation_layouts():
     """3 chunks x 10 updates x 64 envs x 32 steps = 61,440 env steps per seed. A uniformly random hybrid policy
     succeeds in about 4 % of greedy-evaluated Easy episodes (the untrained check below) and about 20 % when
-    sampling (experiments.maze_demo). Greedy validation success after training, seeds 0-5, one per host device,
+    sampling (experiments.maze.demo). Greedy validation success after training, seeds 0-5, one per host device,
     2-core AMD EPYC (re-measured 2026-12-21): 0.996 1.0 0.844 0.98 0.992 0.973 (code perplexity 9.4 9.9 7.6 9.2 8.7
     9.1), threshold 0.9 for 5 of 6; after 2 chunks 0.832 1.0 0.129 0.859 0.934 0.977 (3 of 6), so the budget stays."""
     env, train_params = maze.make("easy")

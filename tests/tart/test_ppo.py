@@ -58,7 +58,7 @@ def test_hppo_solves_the_hybrid_bandit():
 
 @pytest.mark.learning
 def test_hppo_learns_the_easy_maze():
-    """A uniformly random hybrid policy succeeds in about 20 % of Easy episodes (experiments.maze_demo); a
+    """A uniformly random hybrid policy succeeds in about 20 % of Easy episodes (experiments.maze.demo); a
     shortest-path follower returns about 0.9, random play about -1.5. Training success / return of the last 5 of 30
     updates (61,440 env steps), seeds 0-5, one per host device, 2-core AMD EPYC: success 1.0 1.0 0.999 1.0 1.0 1.0,
     return 0.865 0.875 0.775 0.839 0.831 0.870 (thresholds 0.9 and 0.6; at 25 updates seed 2's return was 0.538,

@@ -12,7 +12,7 @@ import pytest
 from pool_toy_env import DIE, ToyEnv
 
 from envs_jax.spec import MASK, VECTOR
-from experiments.checkpointing import Checkpointer, flatten, unflatten
+from experiments.harness.checkpointing import Checkpointer, flatten, unflatten
 from sims.aircombat.host_env import (
     EVALUATION_SEED,
     PoolHostEnv,

@@ -15,8 +15,9 @@ import pytest
 from aircombat_probe_env import ProbedAirCombatEnv
 
 from envs_jax.spec import MASK, VECTOR, EnvSpec, ObsField
-from experiments import opponent
-from experiments.aircombat_config import preset_config, resolve
+from experiments import aircombat, opponent
+from experiments.aircombat.config import preset_config, resolve
+from experiments.harness.config_layers import ConfigError
 from sims.aircombat import learned_pilot, scenarios
 from sims.aircombat.env import AirCombatEnv
 from sims.aircombat.learned_pilot import LearnedPilot, NumpyPolicy, check_agreement, load_policy
@@ -294,7 +295,7 @@ def test_a_generation_scenario_must_keep_the_configs_horizon(tmp_path):
     config = opponent.generation_config(
         opponent.OpponentConfig(preset="tiny", out_dir=str(tmp_path), num_envs=2, num_workers=0), 1
     )
-    with pytest.raises(opponent.ConfigError, match="max_steps"):
-        opponent.aircombat.run(config, scenario=opponent.seat_scenario(("pursuer",), 100))
-    with pytest.raises(opponent.ConfigError, match="scripted"):
+    with pytest.raises(ConfigError, match="max_steps"):
+        aircombat.run(config, scenario=opponent.seat_scenario(("pursuer",), 100))
+    with pytest.raises(ConfigError, match="scripted"):
         opponent.check(opponent.OpponentConfig(scripted=("ace",)))

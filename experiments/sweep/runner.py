@@ -8,7 +8,7 @@
 Suites: `table1` (the paper's seven columns and our tart-no-rep control, on the three maze difficulties and the
 three air-combat scenarios), `ablations` (TART, its three ablations and H-PPO) and `smoke` (2 x 2 tiny maze cells
 of one seed: a machine or a cluster checked end to end in minutes). `--grid FILE` replaces the suite
-by a grid file (experiments/sweep_plan.py's docstring gives its keys and the order of the config layers); every
+by a grid file (experiments/sweep/plan.py's docstring gives its keys and the order of the config layers); every
 cell of it is built and checked before the first one runs, and a bad field is named with its cell.
 
 **Resumable, safe**: each cell is an ordinary run directory, `<out_dir>/<sweep>/<domain>-<scenario>-<algo>/`, run
@@ -19,9 +19,9 @@ the sweep goes on with the next.
 
 **Where**: without `--ray-address` the cells run one after another in this process, each spreading its seeds over
 the local devices as its experiment does. With `--ray-address ADDR` every cell is a Ray task on that cluster
-(experiments/sweep_ray.py: resources per cell from the preset or `--cell-cpus` / `--cell-gpus`, out_dir on shared
+(experiments/sweep/on_ray.py: resources per cell from the preset or `--cell-cpus` / `--cell-gpus`, out_dir on shared
 storage), the same run directories and the same numbers as the local path. `sweep.json` records every cell's
-state after each cell, and `report.md` / `report.json` (experiments/sweep_report.py) are written from whatever
+state after each cell, and `report.md` / `report.json` (experiments/sweep/report.py) are written from whatever
 cells have finished.
 """
 
@@ -38,9 +38,11 @@ from typing import Literal
 
 import tyro
 
-from experiments import chunk_loop, config_layers, reporting, sweep_plan, sweep_report
-from experiments.config_layers import ConfigError
-from experiments.sweep_plan import Cell, Plan
+from experiments.harness import chunk_loop, config_layers, reporting
+from experiments.harness.config_layers import ConfigError
+from experiments.sweep import plan as sweep_plan
+from experiments.sweep import report as sweep_report
+from experiments.sweep.plan import Cell, Plan
 
 
 @dataclasses.dataclass(frozen=True)
@@ -48,7 +50,7 @@ class SweepConfig:
     """One sweep: a grid of cells, the fields set for all of them, and where it runs."""
 
     suite: Literal["table1", "ablations", "smoke"] = "table1"  # the built-in grid (ignored when --grid is given)
-    grid: str | None = None  # a grid file (.toml, .yaml, .yml; experiments/sweep_plan.py) instead of the suite
+    grid: str | None = None  # a grid file (.toml, .yaml, .yml; experiments/sweep/plan.py) instead of the suite
     name: str | None = None  # the sweep directory under out_dir (None: the grid's `name`, its file's stem, the suite)
     out_dir: str = "runs"  # parent of the sweep directory
     preset: Literal["default", "paper", "tiny"] | None = None  # every cell's preset (None: the grid's, else default)
@@ -59,7 +61,7 @@ class SweepConfig:
     algos: tuple[str, ...] = ()  # only these algorithms (empty: all)
     dry_run: bool = False  # print the plan with each cell's state and estimated cost, run nothing
     # run each cell as a task on this Ray cluster ("auto", "ray://head:10001", "local": a fresh local instance);
-    # None: one after another in this process. out_dir must be shared storage (experiments/sweep_ray.py)
+    # None: one after another in this process. out_dir must be shared storage (experiments/sweep/on_ray.py)
     ray_address: str | None = None
     cell_cpus: float | None = None  # CPUs per cell's Ray task (None: its preset's, sweep_ray.CELL_RESOURCES)
     cell_gpus: float | None = None  # GPUs per cell's Ray task (None: its preset's; the paper preset takes 1)
@@ -105,7 +107,7 @@ def run(sweep: SweepConfig, run_cell: Callable[[Cell], dict] = run_cell) -> dict
         write_state(the_plan)
 
     if sweep.ray_address is not None and todo:
-        from experiments import sweep_ray  # Ray is imported only on this path
+        from experiments.sweep import on_ray as sweep_ray  # Ray is imported only on this path
 
         began = time.perf_counter()
         print(f"{len(todo)} cells as Ray tasks on {sweep.ray_address}")

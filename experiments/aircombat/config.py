@@ -1,7 +1,7 @@
 """The air-combat experiment's config: `AirCombatConfig`, its presets, and their resolution and checks.
 
-The layering of `train` / `offpolicy` and the run-directory guard are experiments.config_layers' (shared with the
-maze). Presets:
+The fields both experiments share are experiments.harness.base_config's `RunConfig`; the layering of `train` /
+`offpolicy` and the run-directory guard are experiments.harness.config_layers' (shared with the maze). Presets:
 - `default`: the 2-core machine. 8 envs per seed (all seeds in one pool of 2 workers), 128-step rollouts, an MLP
   over the 40 features (TART's K-step context carries the history), 1M env steps per seed.
 - `paper`: a many-core machine with a GPU: LAG's 1v1 scale (32 envs x 3000 steps per update, 4 epochs, 5
@@ -15,43 +15,27 @@ import dataclasses
 from pathlib import Path
 from typing import Literal
 
-import tyro
-
-from experiments import config_layers
-from experiments.config_layers import Algo, ConfigError
+from experiments.harness import config_layers
+from experiments.harness.base_config import RunConfig
+from experiments.harness.config_layers import ConfigError
 from sims.aircombat.scenarios import SCENARIOS
-from tart_jax.baselines.config import OffPolicyConfig
-from tart_jax.config import TrainConfig
 
 
 @dataclasses.dataclass(frozen=True)
-class AirCombatConfig:
+class AirCombatConfig(RunConfig):
     """One air-combat experiment: several seeds of one algorithm on one scenario (paper Sec. IV-B)."""
 
-    seeds: int = 5  # independent training runs; seed i uses PRNGKey(seed + i)
-    # the target scenario (paper Sec. IV-B.3; hard-scripted: Hard against the scripted pursuer, not the learned one)
-    scenario: Literal["easy", "medium", "hard", "hard-scripted"] = "easy"
-    algo: Algo = "tart"  # algorithm of Table I (sets train switches; the last four are off-policy baselines)
-    total_steps: int | None = None  # env steps per seed (None: the preset's), rounded up to whole chunks
-    preset: Literal["default", "paper", "tiny"] = "default"  # the defaults this config started from
     name: str | None = None  # run directory name under out_dir (None: "aircombat-<scenario>-<algo>")
-    out_dir: str = "runs"  # parent directory of run directories
-    resume: bool = False  # continue the run directory's latest checkpoint (a new run if it has none)
-    curriculum: bool = True  # train through scenarios.curriculum_for(scenario) (False: the target from the start)
-    max_steps: int | None = None  # episode horizon in agent steps for training and evaluation (None: 1800)
-    eval_every: int = 5  # chunks between validations (each one also saves a checkpoint)
     eval_episodes: int = 16  # validation episodes per seed (evaluation pool 0)
     # the PPO family's evaluation policy: the trained stochastic one, or argmax a_d and mean a_c (experiments.aircombat)
     eval_policy: Literal["sample", "greedy"] = "sample"
+    # the target scenario (paper Sec. IV-B.3; hard-scripted: Hard against the scripted pursuer, not the learned one)
+    scenario: Literal["easy", "medium", "hard", "hard-scripted"] = "easy"
+    curriculum: bool = True  # train through scenarios.curriculum_for(scenario) (False: the target from the start)
+    max_steps: int | None = None  # episode horizon in agent steps for training and evaluation (None: 1800)
     test_episodes: int = 32  # test episodes per seed of the best checkpoints (evaluation pool 1)
     replays_per_seed: int = 2  # test episodes per seed saved as ACMI + track PNG (a win and a loss where both occur)
     num_workers: int | None = None  # pool worker processes (None: one per core; 0: in-process)
-    seed: int = 0  # base seed
-    # whether train / offpolicy already hold the layered values (config_layers.layer: preset_config, the CLI, a
-    # sweep); False for a config built by hand, whose sections resolve() layers by inference. Not a flag
-    layered: tyro.conf.Suppress[bool] = False
-    train: TrainConfig = TrainConfig()  # trainer hyperparameters (the layering rule of config_layers applies)
-    offpolicy: OffPolicyConfig = OffPolicyConfig()  # the off-policy baselines' hyperparameters (the same rule)
 
 
 PRESETS: dict[str, dict] = {

@@ -1,7 +1,7 @@
 """The experiment's config: `ExperimentConfig`, its presets, and their resolution and checks.
 
 `resolve(config)` fills what a preset left open, applies the algorithm's switches to the train fields the
-user did not set (see experiments/maze.py's docstring for the rule) and checks every field before anything
+user did not set (see experiments/maze/training.py's docstring for the rule) and checks every field before anything
 is compiled; `check_run_dir` guards an existing run directory and a `--resume` against a changed config.
 """
 
@@ -11,42 +11,27 @@ import dataclasses
 from pathlib import Path
 from typing import Literal
 
-import tyro
-
-from experiments import config_layers, seeds
-from experiments.config_layers import Algo, ConfigError, flat_config  # noqa: F401 (this module's API)
+from experiments.harness import config_layers, seeds
+from experiments.harness.base_config import RunConfig
+from experiments.harness.config_layers import Algo, ConfigError, flat_config  # noqa: F401 (this module's API)
 from tart_jax.baselines.config import OffPolicyConfig
 from tart_jax.config import TrainConfig
 
 
 @dataclasses.dataclass(frozen=True)
-class ExperimentConfig:
+class ExperimentConfig(RunConfig):
     """One maze experiment: several seeds of one algorithm on one difficulty."""
 
-    seeds: int = 5  # independent training runs; seed i uses PRNGKey(seed + i)
-    # maze difficulty (paper Sec. IV-A; "-lenient": the first, uncalibrated Medium and Hard, docs/maze.md "Calibration")
-    difficulty: Literal["easy", "medium", "hard", "medium-lenient", "hard-lenient"] = "easy"
-    algo: Algo = "tart"  # algorithm of Table I (sets train switches; the last four are off-policy baselines)
-    total_steps: int | None = None  # env steps per seed (None: the preset's), rounded up to whole chunks
-    preset: Literal["default", "paper", "tiny"] = "default"  # the defaults this config started from
     name: str | None = None  # run directory name under out_dir (None: "<difficulty>-<algo>")
-    out_dir: str = "runs"  # parent directory of run directories
-    resume: bool = False  # continue the run directory's latest checkpoint (a new run if it has none)
-    eval_every: int = 5  # chunks between validation evaluations (each one also saves a checkpoint)
     eval_episodes: int = 128  # episodes per seed of every validation and of the final test evaluation
     # the PPO family's evaluation policy: the trained stochastic one, or argmax a_d and the mean a_c. Sampling by
     # default, measured: on Hard a greedy policy that once heads into a wall sees the same observation again and
     # repeats the move to the horizon (docs/results/maze-medium-hard.md); the off-policy
     # baselines always play their own greedy policy
     eval_policy: Literal["sample", "greedy"] = "sample"
+    # maze difficulty (paper Sec. IV-A; "-lenient": the first, uncalibrated Medium and Hard, docs/maze.md "Calibration")
+    difficulty: Literal["easy", "medium", "hard", "medium-lenient", "hard-lenient"] = "easy"
     num_devices: int | None = None  # devices the seeds are spread over (None: min(local devices, seeds))
-    seed: int = 0  # base seed
-    # whether train / offpolicy already hold the layered values (config_layers.layer: preset_config, the CLI, a
-    # sweep); False for a config built by hand, whose sections resolve() layers by inference. Not a flag
-    layered: tyro.conf.Suppress[bool] = False
-    train: TrainConfig = TrainConfig()  # trainer hyperparameters (the algo rule of the module docstring applies)
-    # the off-policy baselines' hyperparameters (paddpg, pdqn, mpdqn, hyar; the same algo rule applies)
-    offpolicy: OffPolicyConfig = OffPolicyConfig()
 
 
 # Preset -> ExperimentConfig fields and TrainConfig overrides (the rest: the dataclasses' defaults).

@@ -10,43 +10,29 @@ the branches fly on in lockstep: one batched policy call per step, each branch w
 
 A branch's outcome is (how the episode ended, or still flying; the ownship's missiles, countermeasures and gun
 shots during the branch), so "two codes lead to different outcomes" means a kill against no kill, a launch
-against none, and so on. The numbers are experiments/modes_metrics.py's, plus the spread of the ownship's end
+against none, and so on. The numbers are experiments/modes/metrics.py's, plus the spread of the ownship's end
 positions (metres).
 """
 
 from __future__ import annotations
 
-import dataclasses
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from experiments import config_layers, modes_metrics
-from experiments.aircombat import TEST_POOL, make_session, target_scenario
-from experiments.aircombat_config import AirCombatConfig, resolve
-from experiments.progress import restore_best_params
+from experiments.aircombat.config import AirCombatConfig
+from experiments.aircombat.session import TEST_POOL, load_run, target_scenario
+from experiments.modes import metrics as modes_metrics
 from sims.aircombat import replay
 from sims.aircombat.env import END_CAUSES, AirCombatEnv
-from sims.aircombat.host_env import ACTION_MASK, FEATURES, evaluation_seed, make_evaluation_env
-from tart_jax import branching, ppo, tart
+from sims.aircombat.host_env import ACTION_MASK, FEATURES, evaluation_seed
+from tart_jax import branching, tart
 from tart_jax import evaluate as evaluation
 
 OPTION_NAMES = ("NoOp", "missile", "gun", "countermeasure")
 OUTCOMES = ("", *END_CAUSES)  # "" = still flying at the branch's end
-
-
-def load_run(run_dir: Path, saved: dict):
-    """(resolved AirCombatConfig, best params per seed, Agent) of an experiments.aircombat run directory."""
-    config = config_layers.config_from_saved(AirCombatConfig, saved, Path(run_dir) / "config.json")
-    config = resolve(dataclasses.replace(config, num_workers=0, layered=True))
-    # the trainer's template needs its host env's size (every seed's envs); in-process, only the spec is read
-    num_envs = config.seeds * config.train.num_envs
-    with make_evaluation_env(target_scenario(config), num_envs, TEST_POOL, num_workers=0) as host_env:
-        session = make_session(config, host_env)
-        best_params = restore_best_params(Path(run_dir) / "checkpoints", session.template())
-        return config, best_params, ppo.make_agent(config.train, host_env)
 
 
 def fingerprint(info: dict) -> np.ndarray:

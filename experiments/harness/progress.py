@@ -2,7 +2,7 @@
 
 `Progress` keeps, for the real seeds only (numpy, seed axis first): the training metrics of every update,
 the validation evaluations, and per seed the params of its best validation so far. `save` / `restore`
-put it and the runner states of all seeds into one orbax checkpoint (`experiments.checkpointing`).
+put it and the runner states of all seeds into one orbax checkpoint (`experiments.harness.checkpointing`).
 
 Best checkpoint (the paper evaluates "the best checkpoint"): the validation with the highest success rate,
 then the lowest time to goal (the air combat: TTE); ties go to the later one (at a saturated success rate,
@@ -17,8 +17,8 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from experiments import checkpointing
-from experiments.config_layers import ConfigError
+from experiments.harness import checkpointing
+from experiments.harness.config_layers import ConfigError
 from tart_jax import trainer_state
 
 # 2: the maze PPO family's RunnerState is (learner, carry, env_state); checkpoints without the number hold its

@@ -30,8 +30,10 @@ import tomllib
 from pathlib import Path
 from typing import NamedTuple
 
-from experiments import aircombat_config, config_layers, maze_config, outputs
-from experiments.config_layers import ConfigError
+from experiments.aircombat import config as aircombat_config
+from experiments.harness import config_layers, outputs
+from experiments.harness.config_layers import ConfigError
+from experiments.maze import config as maze_config
 
 # paper Table I's columns (TART, PADDPG, P-DQN, H-PPO, HyAR, TART w/o L_NCE, TART w/o L_VQ) and our control
 # tart-no-rep (H-PPO whose pi_c reads a_d: what TART's code adds over plain a_d conditioning)
@@ -244,6 +246,6 @@ def format_plan(plan: Plan) -> str:
         )
     lines.append(
         f"left to run: {total_steps:,.0f} env steps, ~{total_hours:.1f} h at the 2-core machine's rates "
-        "(experiments.sweep_plan.RATES; a GPU or more cores run faster)"
+        "(experiments.sweep.plan.RATES; a GPU or more cores run faster)"
     )
     return "\n".join(lines)

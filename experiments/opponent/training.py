@@ -46,14 +46,18 @@ import jax
 import numpy as np
 import tyro
 
-from experiments import aircombat, chunk_loop, config_layers, reporting
-from experiments.aircombat_config import AirCombatConfig, preset_config
-from experiments.config_layers import ConfigError
-from experiments.modes_aircombat import load_run
+from experiments import aircombat
+from experiments.aircombat.config import AirCombatConfig, preset_config
+from experiments.aircombat.session import load_run
+from experiments.harness import chunk_loop, config_layers, reporting
+from experiments.harness.config_layers import ConfigError
+from experiments.harness.progress import NonFiniteError
 from sims.aircombat import duels, learned_pilot, scenarios
 from sims.aircombat.host_env import evaluation_seed
 from sims.aircombat.observation import OBSERVATION
 from sims.aircombat.opponents import PILOTS
+from sims.aircombat.pool import PoolTimeoutError
+from sims.aircombat.pool_worker import WorkerError
 from sims.aircombat.replay import plot_tracks, write_acmi
 
 SHIPPED = learned_pilot.PACKAGE_DIR / scenarios.LEARNED_PURSUER
@@ -382,7 +386,7 @@ def run(config: OpponentConfig, argv: list[str] | None = None) -> dict:
 def main(argv: list[str] | None = None) -> dict:
     """The command line; a bad config exits 2, a failed simulator pool or a non-finite loss 1."""
     parse = lambda: tyro.cli(OpponentConfig, args=argv, description=__doc__)  # noqa: E731
-    errors = (aircombat.NonFiniteError, aircombat.WorkerError, aircombat.PoolTimeoutError, FileNotFoundError)
+    errors = (NonFiniteError, WorkerError, PoolTimeoutError, FileNotFoundError)
     return config_layers.run_cli("experiments.opponent", lambda config: run(config, argv), parse, errors)
 
 

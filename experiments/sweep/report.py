@@ -22,7 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments import reporting, sweep_plan
+from experiments.harness import reporting
+from experiments.sweep import plan as sweep_plan
 
 MIN_RUNS = 3  # seeds per cell below which rliable's profiles and probabilities are not computed
 PROFILE_REPS = 1000  # bootstrap resamples of the probability of improvement and the profiles

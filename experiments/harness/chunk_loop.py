@@ -11,8 +11,8 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-from experiments import config_layers, outputs
-from experiments.progress import Progress, check_finite
+from experiments.harness import config_layers, outputs
+from experiments.harness.progress import Progress, check_finite
 
 
 def format_seconds(seconds: float) -> str:

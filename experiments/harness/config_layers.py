@@ -1,9 +1,9 @@
 """What every experiment's config shares: the algorithm names, the layering of defaults / preset / algorithm / user
 values, the common checks, the run-directory guard and the preset-first CLI.
 
-An experiment config (experiments.maze_config.ExperimentConfig, experiments.aircombat_config.AirCombatConfig) is a
-frozen dataclass with at least `seeds`, `algo`, `preset`, `name`, `resume`, `layered`, `train` (TrainConfig) and
-`offpolicy` (OffPolicyConfig).
+An experiment config (experiments.maze.config.ExperimentConfig, experiments.aircombat.config.AirCombatConfig) is a
+frozen dataclass over experiments.harness.base_config.RunConfig, whose fields (`seeds`, `algo`, `preset`, `name`,
+`resume`, `layered`, `train` (TrainConfig), `offpolicy` (OffPolicyConfig), ...) this module reads.
 
 **Layers** (`layer`), applied in this order, each over the one before: the dataclasses' defaults; the preset's
 values; the algorithm's switches in `train` / `offpolicy` (`config_for(algo)`, `offpolicy_config_for(algo)`: H-PPO
@@ -30,7 +30,7 @@ from typing import Literal
 
 import tyro
 
-from experiments import checkpointing
+from experiments.harness import checkpointing
 from tart_jax.baselines.config import OFF_POLICY_ALGORITHMS, OffPolicyConfig, offpolicy_config_for
 from tart_jax.config import TrainConfig, config_for
 

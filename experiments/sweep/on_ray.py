@@ -15,8 +15,8 @@ from __future__ import annotations
 import importlib
 from collections.abc import Callable
 
-from experiments import sweep_plan
-from experiments.sweep_plan import Cell
+from experiments.sweep import plan as sweep_plan
+from experiments.sweep.plan import Cell
 
 # per cell, by preset: the maze's CPU presets spread seeds over the host devices of the cores they get; the
 # paper preset wants an accelerator (and a few cores for the host loop and the air-combat pool)

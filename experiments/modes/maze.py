@@ -17,8 +17,8 @@ then let the policy act for `--steps` steps. Branches share every random number 
 so what differs between them is the intervention's doing. Two rollouts of the sampled policy with nothing forced
 give the floor that chance alone reaches, and --samples draws of pi_c at the branch step its noise. A maze state
 branches by copying its pytree; a JSBSim flight cannot be copied, so each air-combat branch replays the episode's
-seed and actions to the branch point, checked bit for bit (experiments/modes_aircombat.py).
-The numbers (experiments/modes_metrics.py has their definitions): the multi-modality index, the share of states
+seed and actions to the branch point, checked bit for bit (experiments/modes/aircombat.py).
+The numbers (experiments/modes/metrics.py has their definitions): the multi-modality index, the share of states
 where two codes (options) end differently (maze: in different cells; air combat: a kill against none, a launch
 against none, ...), the causal-dependency gap.
 
@@ -43,10 +43,12 @@ import tyro
 
 import envs_jax.maze as maze
 from envs_jax.maze import render
-from experiments import checkpointing, config_layers, modes_aircombat, modes_metrics, reporting, seeds
-from experiments.config_layers import ConfigError
-from experiments.maze_config import ExperimentConfig, resolve
-from experiments.progress import restore_best_params
+from experiments.harness import checkpointing, config_layers, reporting, seeds
+from experiments.harness.config_layers import ConfigError
+from experiments.harness.progress import restore_best_params
+from experiments.maze.config import ExperimentConfig, resolve
+from experiments.modes import aircombat as modes_aircombat
+from experiments.modes import metrics as modes_metrics
 from tart_jax import branching, ppo, tart
 from tart_jax.baselines import OFF_POLICY_ALGORITHMS
 

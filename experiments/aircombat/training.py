@@ -5,9 +5,9 @@ each seed's best checkpoint on the validation episodes, and report it on held-ou
     python -m experiments.aircombat --scenario medium --algo hppo --total-steps 3000000
     python -m experiments.aircombat --name aircombat-easy-tart --resume      # continue the latest checkpoint
 
-The same shape, outputs and guarantees as experiments.maze (the code they share lives in experiments.
-config_layers, experiments.outputs, experiments.progress, experiments.reporting), on the host driver
-(tart_jax.host_driver): all seeds' envs in one pool of JSBSim worker processes, the learner vmapped over seeds.
+The same shape, outputs and guarantees as experiments.maze (the code they share lives in experiments.harness:
+config_layers, outputs, progress, reporting, chunk_loop), on the host driver (tart_jax.host_driver): all seeds'
+envs in one pool of JSBSim worker processes, the learner vmapped over seeds.
 
 - **Curriculum** (`--curriculum`, on by default): training moves through `scenarios.curriculum_for(scenario)`
   (pursuit without weapons, then neutral with weapons, then the target) by the share of the budget done, at
@@ -35,65 +35,36 @@ summary.json, learning_curve.png, replays/ and checkpoints/ (orbax, at every val
 
 from __future__ import annotations
 
-import dataclasses
 import time
 from collections.abc import Callable
-from pathlib import Path
-from typing import NamedTuple
 
 import jax
 import numpy as np
 
-from experiments import checkpointing, chunk_loop, config_layers, outputs, reporting, seeds
-from experiments.aircombat_config import PRESETS, AirCombatConfig, check_run_dir, preset_config, resolve
-from experiments.config_layers import ConfigError
-from experiments.progress import NonFiniteError, Progress
+from experiments.aircombat.config import PRESETS, AirCombatConfig, check_run_dir, preset_config, resolve
+from experiments.aircombat.replays import write_replays
+from experiments.aircombat.session import (
+    TEST_POOL,
+    VALIDATION_POOL,
+    HostSession,
+    evaluate_seeds,
+    make_session,
+    target_scenario,
+    with_horizon,
+)
+from experiments.harness import checkpointing, chunk_loop, config_layers, outputs, seeds
+from experiments.harness.config_layers import ConfigError
+from experiments.harness.progress import NonFiniteError, Progress
 from sims.aircombat import scenarios
-from sims.aircombat.env import END_CAUSES
 from sims.aircombat.host_env import make_evaluation_env, make_host_env
 from sims.aircombat.pool import PoolTimeoutError
 from sims.aircombat.pool_worker import WorkerError
-from tart_jax import baselines, host_driver, ppo
-from tart_jax import evaluate as evaluation
-from tart_jax.baselines import offpolicy
 
 # first rows of the summary table, in this order (the other metrics follow)
 LEADING_METRICS = tuple(
     "success tte spe missiles_fired missiles_hit countermeasures_used countermeasures_effective gun_kills "
     "option_share_0 option_share_1 option_share_2 option_share_3 code_perplexity dead_codes".split()
 )
-VALIDATION_POOL, TEST_POOL = 0, 1  # evaluation_seed indices
-
-
-class PPOState(NamedTuple):
-    """The host PPO trainer's state as one pytree (checkpointed whole); `params` as the experiment reads them."""
-
-    learner: ppo.Learner
-    carry: ppo.RolloutCarry
-
-    @property
-    def params(self):
-        return self.learner.params
-
-
-class HostSession(NamedTuple):
-    """The functions of one run on its training host env (every state with the seed axis first)."""
-
-    init: Callable  # keys (S, 2) -> state
-    update: Callable  # state -> (state, metrics {name: (S,)})
-    resume: Callable  # state -> state with the host env reset and every context restarted
-    template: Callable  # () -> the state's shapes and dtypes (checkpoint restore)
-    policy: Callable  # the per-seed greedy policy (evaluate.make_policy_evaluate's form)
-    num_codes: int  # codes counted at evaluation (0: none)
-
-
-def target_scenario(config: AirCombatConfig) -> scenarios.ScenarioConfig:
-    """The scenario evaluation plays: the target with every weapon on, the horizon `max_steps` if set."""
-    return with_horizon(scenarios.get_scenario(config.scenario), config.max_steps)
-
-
-def with_horizon(scenario: scenarios.ScenarioConfig, max_steps: int | None) -> scenarios.ScenarioConfig:
-    return scenario if max_steps is None else dataclasses.replace(scenario, max_steps=max_steps)
 
 
 def stages(config: AirCombatConfig, num_chunks: int) -> list[tuple[int, scenarios.ScenarioConfig]]:
@@ -135,72 +106,6 @@ class StagedHostEnv:
 
     def close(self) -> None:
         self.env.close()
-
-
-def make_session(config: AirCombatConfig, host_env) -> HostSession:
-    """The host trainer of `config.algo` on `host_env` (all seeds' envs) and its greedy policy."""
-    train, num_seeds = config.train, config.seeds
-    if config.algo in baselines.OFF_POLICY_ALGORITHMS:
-        algorithm = baselines.make_algorithm(config.algo, train, config.offpolicy, host_env)
-        trainer = host_driver.make_offpolicy_host_train(
-            algorithm, train, config.offpolicy, host_env, config.total_steps, num_seeds
-        )
-        policy, _ = offpolicy.greedy_policy(algorithm, host_env, 1)
-        return HostSession(trainer.init, trainer.update, trainer.resume, trainer.template, policy, 0)
-    trainer = host_driver.make_host_train(train, host_env, num_seeds)
-
-    def update(state: PPOState):
-        learner, carry, metrics = trainer.update(state.learner, state.carry)
-        return PPOState(learner, carry), metrics
-
-    policy, _ = evaluation.tart_policy(train, host_env, 1, deterministic=config.eval_policy == "greedy")
-    return HostSession(
-        lambda keys: PPOState(*trainer.init(keys)),
-        update,
-        lambda state: PPOState(state.learner, trainer.resume(state.carry)),
-        lambda: PPOState(*trainer.template()),
-        policy,
-        train.num_codes if train.conditions_on_code and train.use_vq else 0,
-    )
-
-
-def initial_memory(config: AirCombatConfig, num_envs: int):
-    """The evaluation policy's initial carry for `num_envs` envs (TART: the last K - 1 z's and the GRU state;
-    baselines: none)."""
-    if config.algo in baselines.OFF_POLICY_ALGORITHMS:
-        return np.zeros((num_envs, 0), np.float32)
-    return jax.device_get(evaluation.tart_memory(config.train, num_envs))
-
-
-def evaluate_seeds(config: AirCombatConfig, session: HostSession, eval_env, params, episodes: int):
-    """Per-seed summaries of one greedy episode per env of `eval_env` (S * episodes envs, seed s owning envs
-    s * episodes ...), and the raw `evaluate_on_host` result."""
-    policy = evaluation.seed_batched_policy(session.policy, config.seeds)
-    memory = initial_memory(config, eval_env.num_envs)
-    horizon = target_scenario(config).max_steps + 1
-    result = evaluation.evaluate_on_host(
-        policy,
-        memory,
-        eval_env,
-        params,
-        jax.random.PRNGKey(config.seed),
-        max_steps=horizon,
-        num_codes=session.num_codes,
-    )
-    summaries = []
-    for seed in range(config.seeds):
-        rows = slice(seed * episodes, (seed + 1) * episodes)
-        part = {
-            "episode": {name: values[rows] for name, values in result["episode"].items()},
-            "option_counts": result["env_option_counts"][rows].sum(axis=0),
-        }
-        if session.num_codes:
-            part["code_counts"] = result["env_code_counts"][rows].sum(axis=0)
-        summary = evaluation.summarize(part)
-        causes = [episode["end_cause"] for episode in result["episodes"][rows]]
-        summary |= {f"end_{cause}": causes.count(cause) / len(causes) for cause in END_CAUSES}
-        summaries.append(summary)
-    return summaries, result
 
 
 def run(config: AirCombatConfig, scenario: scenarios.ScenarioConfig | None = None, initial_params=None) -> dict:
@@ -318,69 +223,6 @@ def train_chunks(
 
     title = f"{config.name}: {config.algo} on {config.scenario}, {config.seeds} seeds"
     chunk_loop.run_chunks(config, progress, checkpointer, state, run_chunk, validate, title, began, time_metric="tte")
-
-
-def pick_replays(episodes: list[dict], count: int) -> list[int]:
-    """Indices of up to `count` episodes: the first win and the first loss where both occur, then in order."""
-    wins = [i for i, episode in enumerate(episodes) if episode["success"]]
-    losses = [i for i, episode in enumerate(episodes) if not episode["success"]]
-    picked = [group[0] for group in (wins, losses) if group][:count]
-    return picked + [i for i in range(len(episodes)) if i not in picked][: count - len(picked)]
-
-
-def same_episode(replayed: dict, tested: dict, rtol: float = 1e-5) -> bool:
-    """The replay's episode dict equals the test episode's: every count and cause exactly, floats (the return)
-    to `rtol` (its sum of 1800 step rewards rounds by batch size)."""
-    if replayed.keys() != tested.keys():
-        return False
-    return all(
-        np.isclose(a, b, rtol=rtol, atol=0.0) if isinstance(a, float) else a == b
-        for a, b in ((replayed[k], tested[k]) for k in replayed)
-    )
-
-
-def write_replays(
-    config: AirCombatConfig, session: HostSession, params, result: dict, make_test_env: Callable, directory: Path
-) -> list:
-    """Replays of the picked test episodes of every seed's best checkpoint (module docstring) -> their records."""
-    from sims.aircombat.replay import EpisodeRecorder, plot_tracks, write_acmi
-
-    if config.replays_per_seed == 0:
-        return []
-    episodes = config.test_episodes
-    picks = {}  # env index of the test pool -> (seed, test episode)
-    for seed in range(config.seeds):
-        for index in pick_replays(result["episodes"][seed * episodes : (seed + 1) * episodes], config.replays_per_seed):
-            picks[seed * episodes + index] = (seed, index)
-    with make_test_env() as test_env:  # the test again, the picked envs' infos kept
-        test_env.record(sorted(picks))
-        evaluate_seeds(config, session, test_env, params, episodes)
-        recordings = test_env.recordings
-    directory.mkdir(parents=True, exist_ok=True)
-    records = []
-    for env_index, (seed, index) in sorted(picks.items()):
-        recorder = EpisodeRecorder()
-        for info in recordings[env_index]:  # the reset's info, then every step's up to the episode's end
-            recorder.add(info)
-            if "episode" in info:
-                break
-        episode, tested = recorder.episode, result["episodes"][env_index]
-        outcome = "win" if episode["success"] else "loss"
-        stem = f"seed{config.seed + seed}-test{index:03d}-{outcome}"
-        title = f"{config.name} seed {config.seed + seed}, test episode {index}: {outcome} ({episode['end_cause']})"
-        write_acmi(directory / f"{stem}.acmi", recorder.frames, title=title)
-        plot_tracks(directory / f"{stem}.png", recorder.frames, title=title)
-        records.append(
-            {
-                "seed": config.seed + seed,
-                "test_episode": index,
-                "file": stem,
-                "episode": episode,
-                "matches_test": same_episode(episode, tested),
-            }
-        )
-    reporting.write_json({"replays": records}, directory / "replays.json")
-    return [{key: record[key] for key in ("seed", "test_episode", "file", "matches_test")} for record in records]
 
 
 def parse_args(argv: list[str] | None = None) -> AirCombatConfig:

@@ -14,9 +14,9 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments import checkpointing, reporting
-from experiments.config_layers import ConfigError
-from experiments.progress import Progress
+from experiments.harness import checkpointing, reporting
+from experiments.harness.config_layers import ConfigError
+from experiments.harness.progress import Progress
 
 
 def open_run_dir(config, check_run_dir) -> Path:

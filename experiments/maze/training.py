@@ -12,7 +12,7 @@ laptop CPU), `paper` (Learn-to-Follow's ~5M-parameter ResNet, 1024 envs, 20M ste
 **Evaluation policy** (`--eval-policy`): `sample` (default) plays the trained stochastic policy at validation and
 test, `greedy` its argmax a_d and mean a_c; the off-policy baselines always play their own greedy policy.
 
-**Which train fields follow `--algo`** (experiments/config_layers.py): every field you give on the command line
+**Which train fields follow `--algo`** (experiments/harness/config_layers.py): every field you give on the command line
 keeps your value, even one equal to the preset's; every field you did not give comes from `config_for(algo)`, i.e.
 the algorithm's switches win over the preset (H-PPO gets `warmup_updates=0` and no representation under every
 preset), and your own values win over both (`--algo tart --train.no-use-nce` is TART w/o L_NCE).
@@ -37,15 +37,15 @@ import numpy as np
 
 import envs_jax.maze as maze
 from envs_jax.maze import render
-from experiments import checkpointing, chunk_loop, config_layers, outputs, seeds
-from experiments.maze_config import (
+from experiments.harness import checkpointing, chunk_loop, config_layers, outputs, seeds
+from experiments.harness.progress import NonFiniteError, Progress
+from experiments.maze.config import (
     PRESETS,
     ExperimentConfig,
     check_run_dir,
     preset_config,
     resolve,
 )
-from experiments.progress import NonFiniteError, Progress
 from tart_jax import baselines, ppo
 from tart_jax import evaluate as evaluation
 from tart_jax.baselines import offpolicy

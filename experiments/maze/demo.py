@@ -222,5 +222,10 @@ def main(config: DemoConfig) -> dict:
     return metrics
 
 
+def cli(argv: list[str] | None = None) -> dict:
+    """The command line (argv: sys.argv[1:] by default)."""
+    return main(tyro.cli(DemoConfig, args=argv))
+
+
 if __name__ == "__main__":
-    main(tyro.cli(DemoConfig))
+    cli()

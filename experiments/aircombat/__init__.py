@@ -1,0 +1,71 @@
+"""The air-combat experiment (`python -m experiments.aircombat`): its config and presets (config.py), a run's host
+trainer, evaluation and a saved run loaded back (session.py, the library part experiments.modes and
+experiments.opponent use), the test replays (replays.py), the training run and its command line (training.py,
+whose docstring is the `--help` text) and the scripted-episode demo (demo.py).
+
+The names below are the experiment's API (the sweep resolves `experiments.aircombat` and calls its `run`). They are
+re-exported: to replace a function that `run` calls (a test's monkeypatch), patch `experiments.aircombat.training`,
+where it is looked up.
+"""
+
+from experiments.aircombat.config import (
+    PRESETS,
+    RESUMABLE_FIELDS,
+    AirCombatConfig,
+    check_run_dir,
+    preset_config,
+    resolve,
+)
+from experiments.aircombat.replays import pick_replays, same_episode, write_replays
+from experiments.aircombat.session import (
+    TEST_POOL,
+    VALIDATION_POOL,
+    HostSession,
+    PPOState,
+    evaluate_seeds,
+    initial_memory,
+    load_run,
+    make_session,
+    target_scenario,
+    with_horizon,
+)
+from experiments.aircombat.training import (
+    LEADING_METRICS,
+    StagedHostEnv,
+    main,
+    parse_args,
+    run,
+    stage_at,
+    stages,
+    train_chunks,
+)
+
+__all__ = [
+    "LEADING_METRICS",
+    "PRESETS",
+    "RESUMABLE_FIELDS",
+    "TEST_POOL",
+    "VALIDATION_POOL",
+    "AirCombatConfig",
+    "HostSession",
+    "PPOState",
+    "StagedHostEnv",
+    "check_run_dir",
+    "evaluate_seeds",
+    "initial_memory",
+    "load_run",
+    "main",
+    "make_session",
+    "parse_args",
+    "pick_replays",
+    "preset_config",
+    "resolve",
+    "run",
+    "same_episode",
+    "stage_at",
+    "stages",
+    "target_scenario",
+    "train_chunks",
+    "with_horizon",
+    "write_replays",
+]
