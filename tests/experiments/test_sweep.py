@@ -68,19 +68,20 @@ def test_a_tiny_sweep_records_a_failure_resumes_an_interrupted_cell_skips_finish
 @pytest.mark.timeout(1200)
 def test_the_same_sweep_as_ray_tasks_gives_the_same_numbers(sweep_smoke, tmp_path):
     ray = pytest.importorskip("ray")
-    # H-PPO's two cells: the one that finished straight and the one killed and resumed on the local path (two Ray
-    # tasks instead of four: each is a fresh worker process)
-    config = dataclasses.replace(
-        sweep_smoke["config"], out_dir=str(tmp_path / "runs"), ray_address="local", algos=("hppo",)
-    )
+    # the cell killed right after its first checkpoint and resumed on the local path, run straight as one Ray task
+    # (one task, not four: each is a fresh worker process; the local runs' own resume-equals-straight check is
+    # test_experiment_maze.py's)
+    smoke = sweep_smoke["config"]
+    config = dataclasses.replace(smoke, out_dir=str(tmp_path / "runs"), ray_address="local", algos=("hppo",))
+    config = dataclasses.replace(config, scenarios=("medium",))
     ray.init(num_cpus=2, include_dashboard=False, object_store_memory=80 * 2**20, log_to_driver=False)
     try:
         result = sweep.run(config, run_cell=lambda cell: pytest.fail("a Ray sweep ran a cell in the driver"))
     finally:
         ray.shutdown()
     assert set(result["cells"].values()) == {"finished"}
-    assert sorted(result["cells"]) == ["maze-easy-hppo", "maze-medium-hppo"]
-    for cell in ("maze-easy-hppo", "maze-medium-hppo"):  # finished straight / killed and resumed on the local path
+    assert sorted(result["cells"]) == ["maze-medium-hppo"]
+    for cell in result["cells"]:
         with (
             np.load(sweep_smoke["directory"] / cell / "final_metrics.npz") as local,
             np.load(tmp_path / "runs" / "smoke" / cell / "final_metrics.npz") as remote,

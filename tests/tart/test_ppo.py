@@ -6,7 +6,7 @@ import chex
 import jax
 import numpy as np
 import pytest
-from train_helpers import LEARNING_PASSES, LEARNING_SEEDS, passing, train, train_seeds
+from train_helpers import LEARNING_PASSES, LEARNING_SEEDS, passing, train_seeds
 
 import envs_jax.maze as maze
 from envs_jax import probes
@@ -41,19 +41,8 @@ def test_unknown_algo_and_field_are_named():
         TrainConfig(use_representation=False).validate()
 
 
-@pytest.mark.learning
-def test_hppo_solves_the_hybrid_bandit():
-    """Random play returns 0.043 (probes.py); the optimum is 1.0. At learning_rate 1e-3 every seed reached ~0.99
-    by update 14, and then some collapsed (seeds 0 and 1: 0.65 and 0.35 by update 30; not investigated here, a
-    candidate is the advantage normalization of near-constant returns), so the test runs the trainer's default
-    3e-4 for 20 updates (20,480 env steps): mean return of the last 5 updates, seeds 0-5, one per host device,
-    2-core AMD EPYC: 0.989 0.993 0.993 0.996 0.992 0.989 (threshold 0.8; at 30 updates, the earlier budget, 0.948
-    0.984 0.991 0.994 0.997 0.991)."""
-    env, params = probes.make_hybrid_bandit()
-    config = config_for("hppo", num_envs=64, rollout_steps=16, updates_per_chunk=10)
-    _, metrics = train_seeds(env, params, config, LEARNING_SEEDS, chunks=2)
-    count, message = passing(metrics["episode_return"][:, -5:].mean(1), 0.8)
-    assert count >= LEARNING_PASSES, message
+# H-PPO's hybrid bandit: test_tart.py's test_solves_the_hybrid_bandit_that_needs_a_c_given_a_d[hppo], on the tied
+# variant (an a_c that ignores a_d is capped at 1/3); the plain bandit's test here was merged into it (#28)
 
 
 @pytest.mark.learning
@@ -73,18 +62,23 @@ def test_hppo_learns_the_easy_maze():
 
 
 def test_same_seed_same_metrics_and_seeds_vmap():
-    # the settings of test_tart.py's SMALL
+    """make_train's functions vmap over seeds (two keys here), and two trainers built separately give the same
+    numbers bit for bit from the same keys (the second is served by the session's compilation cache); the two
+    seeds train apart. The settings of test_tart.py's SMALL."""
     env, params = maze.make("easy")
     config = config_for(
         "hppo", num_envs=16, rollout_steps=8, updates_per_chunk=2, num_epochs=1, num_minibatches=2, warmup_updates=1
     )
-    state_a, metrics_a = train(env, params, config, seed=3)
-    state_b, metrics_b = train(env, params, config, seed=3)
-    chex.assert_trees_all_equal(metrics_a, metrics_b)
-    chex.assert_trees_all_equal(state_a.params, state_b.params)
-    init, update_chunk = ppo.make_train(config, env, params)
-    states = jax.jit(jax.vmap(init))(jax.random.split(jax.random.PRNGKey(3), 2))
-    states, metrics = jax.jit(jax.vmap(update_chunk))(states)
+    keys = jax.random.split(jax.random.PRNGKey(3), 2)
+
+    def train_vmapped():
+        init, update_chunk = ppo.make_train(config, env, params)
+        return jax.jit(jax.vmap(update_chunk))(jax.jit(jax.vmap(init))(keys))
+
+    states, metrics = train_vmapped()
+    states_again, metrics_again = train_vmapped()
+    chex.assert_trees_all_equal(metrics, metrics_again)
+    chex.assert_trees_all_equal(states.params, states_again.params)
     assert metrics["loss_value"].shape == (2, 2)
     assert np.isfinite(np.asarray(metrics["loss_value"])).all()
     leaves = jax.tree.leaves(states.params)

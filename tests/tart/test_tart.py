@@ -7,6 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from test_reproducibility import CONFIG as GOLDEN_RUN
 from train_helpers import LEARNING_PASSES, LEARNING_SEEDS, passing, rollout_batch, seed_mesh, train, train_seeds
 
 import envs_jax.maze as maze
@@ -34,7 +35,9 @@ def test_solves_the_hybrid_bandit_that_needs_a_c_given_a_d(algo):
     """decoy_value=1: every option pays at its own heading, so an a_c that ignores a_d is capped at 1/3
     (probes.py); random play returns 0.043. Mean return of the last 5 of 20 updates (20,480 env steps), seeds 0-5,
     one per host device, 2-core AMD EPYC: tart 0.991 0.994 0.959 0.982 0.988 0.992; hppo 0.994 0.991 0.989 0.983
-    0.984 0.996 (threshold 0.8; at 15 updates tart 0.841-0.908, too close to it)."""
+    0.984 0.996 (threshold 0.8; at 15 updates tart 0.841-0.908, too close to it). The [hppo] case is also H-PPO's
+    bandit test (test_ppo.py's test on the untied bandit, at the trainer's default learning rate, was merged into it:
+    the tied bandit is the harder of the two)."""
     env, params = probes.make_hybrid_bandit(decoy_value=1.0)
     config = config_for(algo, num_envs=64, rollout_steps=16, updates_per_chunk=10, learning_rate=1e-3, history_len=1)
     _, metrics = train_seeds(env, params, config, LEARNING_SEEDS, chunks=2)
@@ -303,14 +306,16 @@ def test_masked_options_are_never_executed_in_training_rollouts(easy_rollouts):
 
 def test_same_seed_gives_bitwise_equal_tart_metrics():
     """Two trainers built separately (the second is served by the session's compilation cache) give the same
-    numbers bit for bit from the same seed, and others from another."""
+    numbers bit for bit from the same seed, and others from another. The golden run's settings: its programs are
+    test_reproducibility.py's and test_host_driver.py's device run, compiled once for the three (the session's
+    cache)."""
     env, params = maze.make("easy")
-    config = config_for("tart", **SMALL)
-    state_a, metrics_a = train(env, params, config, seed=7)
-    state_b, metrics_b = train(env, params, config, seed=7)
+    config = config_for("tart", **GOLDEN_RUN)
+    state_a, metrics_a = train(env, params, config, seed=0)
+    state_b, metrics_b = train(env, params, config, seed=0)
     chex.assert_trees_all_equal(metrics_a, metrics_b)
     chex.assert_trees_all_equal(state_a.params, state_b.params)
-    _, metrics_c = train(env, params, config, seed=8)
+    _, metrics_c = train(env, params, config, seed=1)
     assert not np.array_equal(metrics_a["loss_total"], metrics_c["loss_total"])
 
 
