@@ -3,9 +3,8 @@ trainer, evaluation and a saved run loaded back (session.py, the library part ex
 experiments.opponent use), the test replays (replays.py), the training run and its command line (training.py,
 whose docstring is the `--help` text) and the scripted-episode demo (demo.py).
 
-The names below are the experiment's API (the sweep resolves `experiments.aircombat` and calls its `run`). They are
-re-exported: to replace a function that `run` calls (a test's monkeypatch), patch `experiments.aircombat.training`,
-where it is looked up.
+Its API, re-exported below, is the maze's counterpart (experiments/maze/__init__.py: the sweep calls `run`; a test
+patches `experiments.aircombat.training`, where `run` looks its functions up).
 """
 
 from experiments.aircombat.config import (

@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from offpolicy_helpers import train_and_evaluate_seeds
-from train_helpers import LEARNING_PASSES, LEARNING_SEEDS, passing
+from train_helpers import WIDE_MARGIN_PASSES, WIDE_MARGIN_SEEDS, passing
 
 from envs_jax import probes
 from tart_jax.baselines import common, offpolicy_config_for, paddpg
@@ -259,11 +259,12 @@ def test_solves_the_hybrid_bandit():
     """The tied bandit of the TART tests: every option pays at its own heading, so an a_c that ignored a_d would
     be capped at 1/3; random play returns 0.043. Greedy return after 8000 env steps, seeds 0-5, 2-core
     AMD EPYC, one seed per host device: 0.997 0.996 0.994 0.985 0.972 0.989 (threshold 0.8; at 4000 steps,
-    2026-12-21, 0.997 0.924 0.791 0.945 0.897 0.908: seed 2 below it, so the budget stays)."""
+    2026-12-21, 0.997 0.924 0.791 0.945 0.897 0.908: seed 2 below it, so the budget stays).
+    CI trains seeds 0-3 and asks 3 of them (train_helpers.WIDE_MARGIN_SEEDS: every seed clears it by >= 0.05)."""
     env, env_params = probes.make_hybrid_bandit(decoy_value=1.0)
-    result = train_and_evaluate_seeds("paddpg", env, env_params, 8000, LEARNING_SEEDS, offpolicy_overrides=LEARNING)
+    result = train_and_evaluate_seeds("paddpg", env, env_params, 8000, WIDE_MARGIN_SEEDS, offpolicy_overrides=LEARNING)
     count, message = passing(result["mean_return"], 0.8)
-    assert count >= LEARNING_PASSES, message
+    assert count >= WIDE_MARGIN_PASSES, message
 
 
 @pytest.mark.background(seconds=56)
@@ -272,8 +273,11 @@ def test_solves_the_hybrid_bandit():
 def test_solves_the_two_step_probe_whose_a_c_depends_on_the_earlier_a_d():
     """A step-2 a_c ignoring d1 returns <= 1/3. At 16,000 env steps 2 of 8 seeds stalled near 0.65 on a 2-core
     AMD EPYC (0.974 0.983 0.971 0.638 0.986 0.988 0.689 0.997, vmapped), so the budget is 32,000. Greedy return,
-    seeds 0-5, one per host device, same machine: 0.996 0.997 0.993 0.988 0.980 0.993."""
+    seeds 0-5, one per host device, same machine: 0.996 0.997 0.993 0.988 0.980 0.993.
+    CI trains seeds 0-3 and asks 3 of them (train_helpers.WIDE_MARGIN_SEEDS: every seed clears it by >= 0.05)."""
     env, env_params = probes.make_two_step_probe(show_context=True)
-    result = train_and_evaluate_seeds("paddpg", env, env_params, 32_000, LEARNING_SEEDS, offpolicy_overrides=LEARNING)
+    result = train_and_evaluate_seeds(
+        "paddpg", env, env_params, 32_000, WIDE_MARGIN_SEEDS, offpolicy_overrides=LEARNING
+    )
     count, message = passing(result["mean_return"], 0.8)
-    assert count >= LEARNING_PASSES, message
+    assert count >= WIDE_MARGIN_PASSES, message

@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from offpolicy_helpers import train_and_evaluate_seeds
-from train_helpers import LEARNING_PASSES, LEARNING_SEEDS, passing
+from train_helpers import LEARNING_PASSES, LEARNING_SEEDS, WIDE_MARGIN_PASSES, WIDE_MARGIN_SEEDS, passing
 
 from envs_jax import probes
 from tart_jax.baselines import common, pdqn, replay
@@ -296,11 +296,12 @@ def test_solves_hybrid_bandit(algo, total_steps):
     Greedy return, seeds 0-5, one per host device, 2-core AMD EPYC, threshold 0.8: P-DQN at 8000 env steps 0.878
     0.936 0.975 0.750 0.997 0.965 (seed 3 short of it, so its budget is 16,000: 0.870 0.887 0.988 0.875 0.967
     0.969); MP-DQN at 4000 (2026-12-21) 0.990 0.995 0.998 0.969 0.987 0.992 (at 8000, the earlier budget, 0.995
-    0.996 0.992 0.998 1.000 0.992)."""
+    0.996 0.992 0.998 1.000 0.992).
+    CI trains seeds 0-3 and asks 3 of them (train_helpers.WIDE_MARGIN_SEEDS: every seed clears it by >= 0.05)."""
     env, env_params = probes.make_hybrid_bandit(decoy_value=1.0)
-    result = train_and_evaluate_seeds(algo, env, env_params, total_steps, LEARNING_SEEDS)
+    result = train_and_evaluate_seeds(algo, env, env_params, total_steps, WIDE_MARGIN_SEEDS)
     count, message = passing(result["mean_return"], 0.8)
-    assert count >= LEARNING_PASSES, message
+    assert count >= WIDE_MARGIN_PASSES, message
 
 
 @pytest.mark.learning

@@ -17,6 +17,12 @@ from tart_jax import ppo
 
 LEARNING_SEEDS = (0, 1, 2, 3, 4, 5)
 LEARNING_PASSES = 5  # of the 6 seeds; each test's docstring lists the per-seed results that set its margin
+# Where every one of the 6 measured seeds clears the threshold by 0.05 or more (each such test's docstring lists
+# them), CI trains the first 4 and asks 3 of them: still one seed of slack for another CPU's rounding, a third
+# less training. The 4 seeds' numbers are the 6-seed run's first 4 (one seed per device either way, the same
+# programs per device).
+WIDE_MARGIN_SEEDS = (0, 1, 2, 3)
+WIDE_MARGIN_PASSES = 3
 
 
 def train(env, env_params, config, seed=0, chunks=1):

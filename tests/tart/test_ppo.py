@@ -6,7 +6,7 @@ import chex
 import jax
 import numpy as np
 import pytest
-from train_helpers import LEARNING_PASSES, LEARNING_SEEDS, passing, train_seeds
+from train_helpers import WIDE_MARGIN_PASSES, WIDE_MARGIN_SEEDS, passing, train_seeds
 
 import envs_jax.maze as maze
 from envs_jax import probes
@@ -51,14 +51,15 @@ def test_hppo_learns_the_easy_maze():
     shortest-path follower returns about 0.9, random play about -1.5. Training success / return of the last 5 of 30
     updates (61,440 env steps), seeds 0-5, one per host device, 2-core AMD EPYC: success 1.0 1.0 0.999 1.0 1.0 1.0,
     return 0.865 0.875 0.775 0.839 0.831 0.870 (thresholds 0.9 and 0.6; at 25 updates seed 2's return was 0.538,
-    so the budget stays)."""
+    so the budget stays).
+    CI trains seeds 0-3 and asks 3 of them (train_helpers.WIDE_MARGIN_SEEDS: every seed clears it by >= 0.05)."""
     env, params = maze.make("easy")
     config = config_for("hppo", num_envs=64, rollout_steps=32, updates_per_chunk=10)
-    _, metrics = train_seeds(env, params, config, LEARNING_SEEDS, chunks=3)
+    _, metrics = train_seeds(env, params, config, WIDE_MARGIN_SEEDS, chunks=3)
     count, message = passing(metrics["success_rate"][:, -5:].mean(1), 0.9)
-    assert count >= LEARNING_PASSES, message
+    assert count >= WIDE_MARGIN_PASSES, message
     count, message = passing(metrics["episode_return"][:, -5:].mean(1), 0.6)
-    assert count >= LEARNING_PASSES, message
+    assert count >= WIDE_MARGIN_PASSES, message
 
 
 def test_same_seed_same_metrics_and_seeds_vmap():

@@ -7,7 +7,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from train_helpers import LEARNING_PASSES, LEARNING_SEEDS, passing, rollout_batch, train_seeds
+from train_helpers import (
+    WIDE_MARGIN_PASSES,
+    WIDE_MARGIN_SEEDS,
+    passing,
+    rollout_batch,
+    train_seeds,
+)
 
 from envs_jax import probes
 from tart_jax import ppo, tart
@@ -127,7 +133,8 @@ def test_tart_with_the_gru_solves_the_two_step_probe():
     return at 1/3), with the GRU between phi and the heads (chunks of 8 steps over 16-step rollouts). Mean return
     of the last 5 of 20 updates (20,480 env steps), seeds 0-5, one per host device, 2-core AMD EPYC: 0.947 0.934
     0.949 0.923 0.943 0.910 (threshold 0.8; at 30 updates, the earlier budget, 0.955 0.962 0.937 0.936 0.979
-    0.968)."""
+    0.968).
+    CI trains seeds 0-3 and asks 3 of them (train_helpers.WIDE_MARGIN_SEEDS: every seed clears it by >= 0.05)."""
     env, params = probes.make_two_step_probe()
     config = config_for(
         "tart",
@@ -139,6 +146,6 @@ def test_tart_with_the_gru_solves_the_two_step_probe():
         torso="gru",
         gru_chunk_len=8,
     )
-    _, metrics = train_seeds(env, params, config, LEARNING_SEEDS, chunks=2)
+    _, metrics = train_seeds(env, params, config, WIDE_MARGIN_SEEDS, chunks=2)
     count, message = passing(metrics["episode_return"][:, -5:].mean(1), 0.8)
-    assert count >= LEARNING_PASSES, message
+    assert count >= WIDE_MARGIN_PASSES, message

@@ -8,7 +8,15 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from test_reproducibility import CONFIG as GOLDEN_RUN
-from train_helpers import LEARNING_PASSES, LEARNING_SEEDS, passing, rollout_batch, seed_mesh, train, train_seeds
+from train_helpers import (
+    WIDE_MARGIN_PASSES,
+    WIDE_MARGIN_SEEDS,
+    passing,
+    rollout_batch,
+    seed_mesh,
+    train,
+    train_seeds,
+)
 
 import envs_jax.maze as maze
 from envs_jax import probes
@@ -37,12 +45,13 @@ def test_solves_the_hybrid_bandit_that_needs_a_c_given_a_d(algo):
     one per host device, 2-core AMD EPYC: tart 0.991 0.994 0.959 0.982 0.988 0.992; hppo 0.994 0.991 0.989 0.983
     0.984 0.996 (threshold 0.8; at 15 updates tart 0.841-0.908, too close to it). The [hppo] case is also H-PPO's
     bandit test (test_ppo.py's test on the untied bandit, at the trainer's default learning rate, was merged into it:
-    the tied bandit is the harder of the two)."""
+    the tied bandit is the harder of the two).
+    CI trains seeds 0-3 and asks 3 of them (train_helpers.WIDE_MARGIN_SEEDS: every seed clears it by >= 0.05)."""
     env, params = probes.make_hybrid_bandit(decoy_value=1.0)
     config = config_for(algo, num_envs=64, rollout_steps=16, updates_per_chunk=10, learning_rate=1e-3, history_len=1)
-    _, metrics = train_seeds(env, params, config, LEARNING_SEEDS, chunks=2)
+    _, metrics = train_seeds(env, params, config, WIDE_MARGIN_SEEDS, chunks=2)
     count, message = passing(metrics["episode_return"][:, -5:].mean(1), 0.8)
-    assert count >= LEARNING_PASSES, message
+    assert count >= WIDE_MARGIN_PASSES, message
 
 
 @pytest.mark.learning
@@ -51,12 +60,13 @@ def test_solves_the_two_step_probe_whose_a_c_depends_on_the_earlier_a_d(algo):
     """Step 2 must pick the heading of the option taken at step 1; ignoring it caps the return at 1/3. Mean return
     of the last 5 of 20 updates (20,480 env steps), seeds 0-5, one per host device, 2-core AMD EPYC: tart 0.981
     0.974 0.982 0.982 0.974 0.973; hppo 0.987 0.949 0.943 0.948 0.969 0.916 (threshold 0.8; at 30 updates, the
-    earlier budget: tart 0.986 0.927 0.951 0.979 0.838 0.976, hppo 0.922 0.977 0.983 0.959 0.971 0.864)."""
+    earlier budget: tart 0.986 0.927 0.951 0.979 0.838 0.976, hppo 0.922 0.977 0.983 0.959 0.971 0.864).
+    CI trains seeds 0-3 and asks 3 of them (train_helpers.WIDE_MARGIN_SEEDS: every seed clears it by >= 0.05)."""
     env, params = probes.make_two_step_probe()
     config = config_for(algo, num_envs=64, rollout_steps=16, updates_per_chunk=10, learning_rate=1e-3, history_len=2)
-    _, metrics = train_seeds(env, params, config, LEARNING_SEEDS, chunks=2)
+    _, metrics = train_seeds(env, params, config, WIDE_MARGIN_SEEDS, chunks=2)
     count, message = passing(metrics["episode_return"][:, -5:].mean(1), 0.8)
-    assert count >= LEARNING_PASSES, message
+    assert count >= WIDE_MARGIN_PASSES, message
 
 
 MEMORY_SEEDS = (0, 1, 2, 3)
@@ -120,12 +130,13 @@ def test_solves_the_vector_only_box_bandit_from_the_spec_alone(algo):
     0.029. Mean return of the last 5 of 30 updates (30,720 env steps), seeds 0-5, one per host device, 2-core AMD
     EPYC: tart 0.943 0.913 0.983 0.901 0.850 0.919; hppo 0.882 0.958 0.941 0.918 0.905 0.985 (threshold 0.8; at 20
     updates tart 0.869-0.923 but hppo's seed 0 at 0.699; at 80, the earlier budget, tart 0.940-0.987, hppo
-    0.933-0.989)."""
+    0.933-0.989).
+    CI trains seeds 0-3 and asks 3 of them (train_helpers.WIDE_MARGIN_SEEDS: every seed clears it by >= 0.05)."""
     env, params = probes.make_box_bandit()
     config = config_for(algo, num_envs=64, rollout_steps=16, updates_per_chunk=10, learning_rate=1e-3, history_len=1)
-    _, metrics = train_seeds(env, params, config, LEARNING_SEEDS, chunks=3)
+    _, metrics = train_seeds(env, params, config, WIDE_MARGIN_SEEDS, chunks=3)
     count, message = passing(metrics["episode_return"][:, -5:].mean(1), 0.8)
-    assert count >= LEARNING_PASSES, message
+    assert count >= WIDE_MARGIN_PASSES, message
 
 
 def test_the_stored_code_and_log_probs_are_reproduced_by_the_loss(easy_rollouts):
