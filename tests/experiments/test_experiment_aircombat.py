@@ -11,7 +11,7 @@ import pytest
 
 pytest.importorskip("jsbsim")
 
-from runs import AIRCOMBAT_ALGOS  # noqa: E402
+from runs import AIRCOMBAT_ALGOS, RUN_OUTPUTS  # noqa: E402
 from runs import AIRCOMBAT_TINY as TINY  # noqa: E402
 
 from experiments import aircombat as experiment  # noqa: E402
@@ -25,18 +25,7 @@ from sims.aircombat.host_env import make_evaluation_env, make_host_env  # noqa: 
 
 pytestmark = pytest.mark.jsbsim
 
-OUTPUTS = (
-    "config.json",
-    "curves.npz",
-    "curves.csv",
-    "eval.npz",
-    "eval.csv",
-    "final_metrics.npz",
-    "final_metrics.csv",
-    "summary.json",
-    "learning_curve.png",
-    "replays/replays.json",
-)
+OUTPUTS = (*RUN_OUTPUTS, "replays/replays.json")
 PAPER_METRICS = (
     "success",
     "tte",

@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 from paths import REPOSITORY
 from runs import MAZE_TINY as TINY
-from runs import ExperimentRun
+from runs import RUN_OUTPUTS, ExperimentRun
 
 import envs_jax.maze as maze
 from experiments import maze as experiment
@@ -28,18 +28,7 @@ from experiments.maze import training  # where run looks build_trainer up (the p
 from tart_jax import evaluate as evaluation
 from tart_jax import ppo
 
-OUTPUTS = (
-    "config.json",
-    "curves.npz",
-    "curves.csv",
-    "eval.npz",
-    "eval.csv",
-    "final_metrics.npz",
-    "final_metrics.csv",
-    "summary.json",
-    "learning_curve.png",
-    "heatmap.png",
-)
+OUTPUTS = (*RUN_OUTPUTS, "heatmap.png")
 
 
 @pytest.fixture(scope="module")

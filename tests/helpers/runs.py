@@ -36,6 +36,19 @@ import experiments
 MAZE_TINY = ["--preset", "tiny", "--seeds", "2"]  # 2 chunks of 2 updates of 8 envs x 8 steps, val every chunk
 AIRCOMBAT_TINY = ["--preset", "tiny", "--seeds", "2"]  # 3 chunks of 1 update of 2 envs x 8 steps, val every chunk
 AIRCOMBAT_ALGOS = ("tart-no-nce", "tart-no-vq", "hppo", "paddpg", "pdqn", "mpdqn", "hyar")  # TART: the tiny run
+# the files every experiment run writes into its directory (experiments/harness/outputs.py); each experiment adds
+# its own (the maze's visitation heatmap, the air combat's replays)
+RUN_OUTPUTS = (
+    "config.json",
+    "curves.npz",
+    "curves.csv",
+    "eval.npz",
+    "eval.csv",
+    "final_metrics.npz",
+    "final_metrics.csv",
+    "summary.json",
+    "learning_curve.png",
+)
 
 
 class ExperimentRun:
