@@ -40,6 +40,7 @@ import optax
 
 from envs_jax.spec import spec_of
 from tart_jax import losses, objective, observations, representation, tart
+from tart_jax.batched_init import batched_draws
 from tart_jax.config import TrainConfig
 from tart_jax.trainer_state import Learner, RolloutCarry, RunnerState, Transition
 
@@ -58,7 +59,7 @@ def start(key: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
 def init_from_obs(config: TrainConfig, agent: tart.Agent, optimizer, init_key, key, obs: dict):
     """(Learner, RolloutCarry) for the first observations obs (B, ...) of a fresh run."""
     k = config.history_len
-    params = agent.init(init_key, obs)
+    params = batched_draws(agent.init)(init_key, obs)  # the same values as agent.init, a third the compile
     carry = RolloutCarry(
         obs=obs,
         z_past=jnp.zeros((config.num_envs, k - 1, config.state_dim)),

@@ -25,6 +25,7 @@ from tart_jax import evaluate as evaluation
 from tart_jax.baselines import replay
 from tart_jax.baselines.common import Algorithm, Transition
 from tart_jax.baselines.config import OffPolicyConfig
+from tart_jax.batched_init import batched_draws
 from tart_jax.config import TrainConfig
 
 
@@ -89,7 +90,7 @@ def make_parts(
 
     def init_from_obs(agent_key: jax.Array, key: jax.Array, obs, env_state=None) -> OffPolicyState:
         one_obs = jax.tree.map(lambda x: x[0], obs)
-        agent = algorithm.init(agent_key, one_obs)
+        agent = batched_draws(algorithm.init)(agent_key, one_obs)  # algorithm.init's values, a smaller program
         example = Transition(
             obs=one_obs,
             option=jnp.int32(0),
