@@ -18,7 +18,6 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
-import scipy.stats
 
 CI_SIZE = 0.95  # coverage of the bootstrap confidence intervals
 BOOTSTRAP_REPS = 2000  # stratified bootstrap resamples (rliable's default 50,000 takes seconds per metric)
@@ -141,6 +140,8 @@ def across_seeds(scores: dict[str, np.ndarray], random_seed: int = 0) -> dict[st
 def _column_iqm(matrix: np.ndarray) -> np.ndarray:
     """The IQM of each column of (runs, metrics): rliable's `metrics.aggregate_iqm` (scipy's 25 % trim_mean)
     of every column, in one vectorized call (the bootstrap calls it 2000 times)."""
+    import scipy.stats  # here: 0.7 s of every experiment process's imports, used only by the statistics
+
     return np.atleast_1d(scipy.stats.trim_mean(matrix, proportiontocut=0.25, axis=0))
 
 

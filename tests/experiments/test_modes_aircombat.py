@@ -19,6 +19,7 @@ from sims.aircombat import branches  # noqa: E402
 from sims.aircombat.env import AirCombatEnv  # noqa: E402
 from sims.aircombat.host_env import evaluation_seed, make_evaluation_env  # noqa: E402
 from tart_jax import ppo  # noqa: E402
+from tart_jax.batched_init import batched_draws  # noqa: E402
 
 pytestmark = pytest.mark.jsbsim
 
@@ -57,7 +58,7 @@ def flight():
     with make_evaluation_env(modes_aircombat.target_scenario(config), 2, TEST_POOL, num_workers=0) as host_env:
         agent = ppo.make_agent(config.train, host_env)
         obs = host_env.reset()
-    params = agent.init(jax.random.PRNGKey(0), obs)
+    params = jax.jit(batched_draws(agent.init))(jax.random.PRNGKey(0), obs)  # one program, not op by op
     return modes_aircombat.Flight(agent, params, config)
 
 

@@ -25,6 +25,7 @@ from sims.aircombat.observation import OBS_DIM
 from sims.aircombat.opponents import PilotMix, ScriptedPilot
 from sims.aircombat.pool import EnvPool
 from tart_jax import tart
+from tart_jax.batched_init import batched_draws
 
 SPEC = EnvSpec(
     (ObsField("features", (OBS_DIM,), VECTOR), ObsField("action_mask", (4,), MASK)), 4, 4, (0.0,) * 4, (1.0,) * 4
@@ -41,12 +42,14 @@ def random_params(agent, seed: int = 0, scale: float = 0.3):
 
     @jax.jit  # one program: op by op the init and the noise compiled some 70 small ones
     def noisy_init():
-        params = agent.init(jax.random.PRNGKey(seed), obs)
-        # non-zero biases and larger weights, so that every term of the forward pass shows in the outputs
+        params = batched_draws(agent.init)(jax.random.PRNGKey(seed), obs)
+        # non-zero biases and larger weights, so that every term of the forward pass shows in the outputs; one draw
+        # for all of them (a draw per leaf compiled a Threefry loop per leaf)
         leaves, tree = jax.tree.flatten(params)
-        keys = jax.random.split(jax.random.PRNGKey(seed + 1), len(leaves))
-        noise = [scale * jax.random.normal(k, leaf.shape) for leaf, k in zip(leaves, keys, strict=True)]
-        return jax.tree.unflatten(tree, [leaf + n for leaf, n in zip(leaves, noise, strict=True)])
+        sizes = [leaf.size for leaf in leaves]
+        noise = scale * jax.random.normal(jax.random.PRNGKey(seed + 1), (sum(sizes),))
+        pieces = jnp.split(noise, np.cumsum(sizes)[:-1])
+        return jax.tree.unflatten(tree, [leaf + n.reshape(leaf.shape) for leaf, n in zip(leaves, pieces, strict=True)])
 
     return noisy_init()
 
