@@ -13,7 +13,7 @@ from collections.abc import Callable
 
 import jax
 import numpy as np
-from jax.sharding import Mesh, PartitionSpec
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 
 def available_devices() -> int:
@@ -48,6 +48,14 @@ class SeedMesh:
         """(num_seeds, ...) host arrays -> (padded_seeds, ...), the extra rows repeating the first seeds."""
         rows = np.arange(self.padded_seeds) % self.num_seeds
         return jax.tree.map(lambda x: np.asarray(x)[rows], tree)
+
+    def place(self, tree):
+        """(padded_seeds, ...) host arrays -> device arrays placed as `map`'s outputs are: a restored state then calls
+        the programs a fresh one compiled (host arrays compiled them again: ~18 CPU-s for a tiny TART run's update
+        chunk on `--resume`, which the persistent compilation cache could not serve)."""
+        split, replicated = NamedSharding(self.mesh, PartitionSpec("seed")), NamedSharding(self.mesh, PartitionSpec())
+        # XLA returns a zero-size output (the maze's empty background agents) replicated, not split
+        return jax.tree.map(lambda x: jax.device_put(x, split if np.size(x) else replicated), tree)
 
     def unpad(self, tree):
         """(padded_seeds, ...) device arrays -> (num_seeds, ...) numpy arrays on the host."""

@@ -146,7 +146,7 @@ def run(config: ExperimentConfig, make_train: Callable = ppo.make_train) -> dict
     test_keys = seeds.seed_keys(config, 2)
     if config.resume and checkpointer.latest_restorable_step() is not None:
         progress, host_state = Progress.restore(checkpointer, trainer.template)
-        state = mesh.pad(host_state)
+        state = mesh.place(mesh.pad(host_state))
         done = f"{progress.chunk} of {num_chunks} chunks done"
         print(f"resumed from checkpoint {progress.chunk} in {checkpointer.directory} ({done})")
     else:
