@@ -198,8 +198,15 @@ def learned_seeds():
 
 
 @pytest.fixture(scope="module")
-def learned(learned_seeds):
-    return {"state": jax.tree.map(lambda x: x[0], learned_seeds["state"])}
+def learned(request):
+    """Seed 0's trained state: from the learning test's six seeds when that test runs too, else seed 0 trained alone
+    (the inner loop, `-m "not learning"`, trains no learning run; the checks below read the state's structure and
+    recompute from it, whatever its numbers)."""
+    if any(item.originalname == "test_hyar_solves_the_hybrid_bandit" for item in request.session.items):
+        return {"state": jax.tree.map(lambda x: x[0], request.getfixturevalue("learned_seeds")["state"])}
+    env, params = probes.make_hybrid_bandit(decoy_value=1.0)
+    alone = train_and_evaluate_seeds("hyar", env, params, 4000, (0,), offpolicy_overrides=BANDIT_OVERRIDES)
+    return {"state": jax.tree.map(lambda x: x[0], alone["state"])}
 
 
 @pytest.mark.learning
