@@ -39,7 +39,7 @@ __all__ = ["batched_draws"]
 
 DRAWS = ("truncated_normal", "normal", "uniform")
 _ORIGINAL = {name: getattr(jax_random, name) for name in DRAWS}
-_SWAP = threading.RLock()  # one swap at a time: a trace in another thread sees jax's functions or a whole swap
+_SWAP = threading.RLock()  # one swap at a time; a draw from any other thread goes to jax's own function
 
 
 class Draw(NamedTuple):
@@ -123,8 +123,14 @@ def _values(draws: list[Draw]) -> list[jax.Array]:
 @contextlib.contextmanager
 def _draws_replaced(make: Callable[[str], Callable]):
     with _SWAP:
+        owner = threading.get_ident()
         for name in DRAWS:
-            setattr(jax_random, name, make(name))
+            swapped, original = make(name), _ORIGINAL[name]
+            setattr(
+                jax_random,
+                name,
+                lambda *a, _s=swapped, _o=original, **k: (_s if threading.get_ident() == owner else _o)(*a, **k),
+            )
         try:
             yield
         finally:
