@@ -29,8 +29,9 @@ class AirCombatConfig(RunConfig):
     eval_episodes: int = 16  # validation episodes per seed (evaluation pool 0)
     # the PPO family's evaluation policy: the trained stochastic one, or argmax a_d and mean a_c (experiments.aircombat)
     eval_policy: Literal["sample", "greedy"] = "sample"
-    # the target scenario (paper Sec. IV-B.3; hard-scripted: Hard against the scripted pursuer, not the learned one)
-    scenario: Literal["easy", "medium", "hard", "hard-scripted"] = "easy"
+    # the target scenario (paper Sec. IV-B.3; hard-scripted: the former name of hard; hard-learned: Hard's geometry
+    # against our learned pursuer; easy-close: the former Easy, a probe won by chance; sims/aircombat/scenarios.py)
+    scenario: Literal["easy", "medium", "hard", "hard-scripted", "hard-learned", "easy-close"] = "easy"
     curriculum: bool = True  # train through scenarios.curriculum_for(scenario) (False: the target from the start)
     max_steps: int | None = None  # episode horizon in agent steps for training and evaluation (None: 1800)
     test_episodes: int = 32  # test episodes per seed of the best checkpoints (evaluation pool 1)
@@ -93,7 +94,15 @@ PRESETS: dict[str, dict] = {
     },
 }
 # fields that do not change what a run computes: they may differ between a run and its --resume
-RESUMABLE_FIELDS = ("resume", "layered", "total_steps", "out_dir", "num_workers", "replays_per_seed", "test_episodes")
+RESUMABLE_FIELDS = (
+    "resume",
+    "layered",
+    "total_steps",
+    "out_dir",
+    "num_workers",
+    "replays_per_seed",
+    "test_episodes",
+)
 
 
 def preset_config(preset: str = "default", **fields) -> AirCombatConfig:

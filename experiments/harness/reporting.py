@@ -11,6 +11,7 @@ import contextlib
 import csv
 import io
 import json
+import math
 import os
 import tempfile
 import warnings
@@ -76,6 +77,15 @@ def write_per_seed_table(index: dict[str, np.ndarray], values: dict[str, np.ndar
             row = [seed, *(index[name][position].item() for name in index)]
             rows.append(row + [values[name][seed, position].item() for name in names])
     return write_csv(["seed", *index, *names], rows, path)
+
+
+def wilson(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """The Wilson score interval of a binomial rate (95 % by default); (nan, nan) for no trials."""
+    if n == 0:
+        return math.nan, math.nan
+    p = successes / n
+    centre, half = p + z * z / (2 * n), z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
+    return (centre - half) / (1 + z * z / n), (centre + half) / (1 + z * z / n)
 
 
 def across_seeds(scores: dict[str, np.ndarray], random_seed: int = 0) -> dict[str, dict]:

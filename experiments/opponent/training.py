@@ -1,7 +1,7 @@
 """Train Hard's learned opponent, freeze it into numpy weights, measure it, and (with --ship) ship it.
 
     python -m experiments.opponent                       # 3 generations into runs/opponent/
-    python -m experiments.opponent --ship                # ... and install the last one as Hard's opponent
+    python -m experiments.opponent --ship                # ... and install the last one as hard-learned's opponent
     python -m experiments.opponent --resume              # continue an interrupted training
 
 The paper's Hard opponent is a learned pursuer "pre-trained and fixed during both training and evaluation"
@@ -35,7 +35,6 @@ sims/aircombat/learned_pursuer.npz + .json (the manifest: the command, configs, 
 from __future__ import annotations
 
 import dataclasses
-import math
 import subprocess
 import sys
 import time
@@ -52,6 +51,7 @@ from experiments.aircombat.session import load_run
 from experiments.harness import chunk_loop, config_layers, reporting
 from experiments.harness.config_layers import ConfigError
 from experiments.harness.progress import NonFiniteError
+from experiments.harness.reporting import wilson
 from sims.aircombat import duels, learned_pilot, scenarios
 from sims.aircombat.host_env import evaluation_seed
 from sims.aircombat.observation import OBSERVATION
@@ -228,15 +228,6 @@ def train_generation(config: OpponentConfig, generation: int, earlier: list[Path
 
 def saved_config(config: OpponentConfig, generation: int) -> dict:
     return config_layers.read_json(run_root(config) / f"gen{generation}" / "config.json")
-
-
-def wilson(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
-    """The Wilson score interval of a binomial rate (95 % by default)."""
-    if n == 0:
-        return math.nan, math.nan
-    p = successes / n
-    centre, half = p + z * z / (2 * n), z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
-    return (centre - half) / (1 + z * z / n), (centre + half) / (1 + z * z / n)
 
 
 def hard_against(opponent: Path | None, max_steps: int) -> scenarios.ScenarioConfig:

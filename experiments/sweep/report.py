@@ -322,7 +322,7 @@ def write_report(plan: sweep_plan.Plan) -> dict:
         "(Table I, 5 seeds, its own budget) and our difference beside ours.",
         "",
     ]
-    report = {"name": plan.name, "cells": {}, "table1": {}, "fig4": {}, "curves": {}, "rliable": {}}
+    report = {"name": plan.name, "cells": {}, "table1": {}, "references": {}, "fig4": {}, "curves": {}, "rliable": {}}
     for key, (state, detail) in states.items():
         entry = {"state": state, "detail": detail}
         if key in results:
@@ -332,6 +332,10 @@ def write_report(plan: sweep_plan.Plan) -> dict:
         table, numbers = table_one(results, domain, plan.cells)
         report["table1"][domain] = numbers
         lines += [f"## {domain}: Table I (test success, %)", "", *table, ""]
+        references = reference_lines(directory, domain, plan.cells)
+        if references is not None:
+            report["references"][domain], block = references
+            lines += block
         fig4 = plot_fig4(results, domain, plan.cells, directory / f"fig4_{domain}.png")
         if fig4 is not None:
             report["fig4"][domain] = fig4.name
@@ -350,6 +354,35 @@ def write_report(plan: sweep_plan.Plan) -> dict:
         file.write("\n".join(lines) + "\n")
     reporting.write_json(report, directory / "report.json")
     return report
+
+
+def reference_lines(directory: Path, domain: str, cells: list) -> tuple[dict, list[str]] | None:
+    """The references that learn nothing (`references_<domain>.json`, experiments.references) on the sweep's
+    scenarios, as ({scenario: {reference: summary}}, markdown lines); None when the sweep has no such file."""
+    saved = sweep_plan.read_json_or_none(directory / f"references_{domain}.json")
+    if saved is None:
+        return None
+    scenarios = [s for s in dict.fromkeys(c.scenario for c in cells if c.domain == domain) if s in saved["table"]]
+    if not scenarios:
+        return None
+    table = {s: saved["table"][s] for s in scenarios}
+    names = list(dict.fromkeys(name for s in scenarios for name in table[s]))
+    lines = [
+        "References that learn nothing on the same test episodes (experiments.references; success %, Wilson 95 % CI):",
+        "",
+        "| reference | " + " | ".join(scenarios) + " |",
+        "|" + "---|" * (1 + len(scenarios)),
+    ]
+    for name in names:
+        cells_text = []
+        for s in scenarios:
+            entry = table[s].get(name)
+            low, high = entry["success_ci95"] if entry else (None, None)
+            cells_text.append(
+                f"{100 * entry['success']:.1f} [{100 * low:.1f}, {100 * high:.1f}]" if entry else "not measured"
+            )
+        lines.append(f"| {name} | " + " | ".join(cells_text) + " |")
+    return table, [*lines, ""]
 
 
 def rliable_lines(domain: str, comparison: dict) -> list[str]:

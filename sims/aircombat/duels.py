@@ -1,8 +1,11 @@
 """Duels: a pilot in the ownship's seat against a scenario's opponent, over fixed seeds, to measure an opponent.
 
-The ownship is flown by a named pilot: "noop" (NoOp, neutral stick: an aircraft that does nothing), a scripted
-pilot's name (`opponents.PILOTS`, on `env.pilot_view()`), or a learned pilot's .npz (`learned_pilot`, on the
-ownship's own observation). The opponent is whatever the scenario flies. Outcomes are counted from the
+The ownship is flown by a named pilot: "noop" (NoOp, neutral stick: an aircraft that does nothing), "random" (a_d
+uniform over the options valid at that step, a_c uniform on [0, 1]^4, from a generator seeded by the episode's
+seed), "missile-when-valid" (Missile whenever the mask allows it, else NoOp; neutral stick), a scripted pilot's
+name (`opponents.PILOTS`, on `env.pilot_view()`), or a learned pilot's .npz (`learned_pilot`, on the ownship's
+own observation). The first three and the scripted "pursuer" and "expert" are experiments.references' ownships
+that learn nothing. The opponent is whatever the scenario flies. Outcomes are counted from the
 opponent's side (`outcome`). Episodes run in-process, spread over spawned worker processes that import numpy,
 jsbsim and this package only (no JAX), each episode seeded by its own seed: the results do not depend on how
 many workers there are.
@@ -21,8 +24,9 @@ from sims.aircombat.autopilot import action_from_controls
 from sims.aircombat.env import AirCombatEnv
 from sims.aircombat.opponents import pilot_for
 from sims.aircombat.replay import record_episode
+from sims.aircombat.weapons import MISSILE, NOOP
 
-NOOP_PILOT = "noop"
+NOOP_PILOT, RANDOM_PILOT, MISSILE_WHEN_VALID = "noop", "random", "missile-when-valid"
 NEUTRAL = np.array([0.5, 0.5, 0.5, 0.5], np.float32)  # a_c of a centred stick at military power
 OPPONENT_WINS = ("shot_down_missile", "shot_down_gun", "crashed_floor", "crashed_overload", "crashed_nonfinite")
 OWNSHIP_WINS = ("opponent_shot_down_missile", "opponent_shot_down_gun", "opponent_crashed")
@@ -39,6 +43,15 @@ def ownship_policy(env: AirCombatEnv, pilot: str, seed: int) -> Callable:
     """policy(obs, info) -> action of the named ownship pilot (module docstring) on `env`."""
     if pilot == NOOP_PILOT:
         return lambda obs, info: (0, NEUTRAL)
+    if pilot == MISSILE_WHEN_VALID:
+        return lambda obs, info: (MISSILE if info["action_mask"][MISSILE] else NOOP, NEUTRAL)
+    if pilot == RANDOM_PILOT:
+        rng = np.random.default_rng(seed)
+
+        def random_policy(obs, info):
+            return int(rng.choice(np.flatnonzero(info["action_mask"]))), rng.uniform(0.0, 1.0, 4).astype(np.float32)
+
+        return random_policy
     flier = pilot_for(pilot)
     flier.reset(np.random.default_rng(seed))
 

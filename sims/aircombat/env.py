@@ -154,7 +154,7 @@ class AirCombatEnv(gym.Env):
             shot_down=own.lost_to in ("missile", "gun"),
             crashed=own.lost_to in ("floor", "overload", "nonfinite", "collision"),
             fired_missile=own_outcome.launched is not None,
-            fired_countermeasure=own_outcome.defeated is not None,
+            fired_countermeasure=own_outcome.executed == weapons.DEFENSE,
         )
         self._return += reward
         info = self._info(events)
@@ -191,12 +191,16 @@ class AirCombatEnv(gym.Env):
             threat,
             time_s,
             len(self._missiles),
+            self.np_random,
+            self._own_envelope if side is self._own else self._opp_envelope,
         )
         if outcome.launched is not None:
             self._missiles.append(outcome.launched)
             events.append(f"{side.name} fired missile {outcome.launched.id}")
-        if outcome.defeated is not None:
-            events.append(f"{side.name} defeated missile {outcome.defeated.id} with a countermeasure")
+        for missile in outcome.defeated:
+            events.append(f"{side.name} defeated missile {missile.id} with a countermeasure")
+        for missile in outcome.failed:
+            events.append(f"{side.name} failed to defeat missile {missile.id} with a countermeasure")
         if outcome.gun_kill:
             other.alive, other.lost_to = False, "gun"
             events.append(f"{side.name} shot down {other.name} with the gun")
@@ -274,9 +278,11 @@ class AirCombatEnv(gym.Env):
             weapons.update_lock(self._own.arsenal, self._own_rel, self._agent_dt)
             weapons.update_lock(self._opp.arsenal, self._opp_rel, self._agent_dt)
         radius = self.scenario.ownship_weapons.countermeasure_radius_m
-        self._own_threat = weapons.threatening_missile(self._missiles, OWNSHIP, own.position_m, radius)
+        self._own_envelope = weapons.missiles_in_envelope(self._missiles, OWNSHIP, own.position_m, radius)
         radius = self.scenario.opponent_weapons.countermeasure_radius_m
-        self._opp_threat = weapons.threatening_missile(self._missiles, OPPONENT, opp.position_m, radius)
+        self._opp_envelope = weapons.missiles_in_envelope(self._missiles, OPPONENT, opp.position_m, radius)
+        self._own_threat = self._own_envelope[0] if self._own_envelope else None
+        self._opp_threat = self._opp_envelope[0] if self._opp_envelope else None
         time_s = self._steps * self._agent_dt
         alive = self._own.alive and self._opp.alive
         self._own_mask = weapons.action_mask(self._own.arsenal, self._own_rel, self._own_threat, time_s) & alive

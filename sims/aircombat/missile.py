@@ -8,6 +8,19 @@ the line-of-sight rates with a gain decaying from 3 to 0 over the life. Stepped 
 TART's extra rule (paper Sec. IV-B): a missile stays effective only while its launcher keeps the lock it
 fired with; `lock_break_tolerance_s` says how long a broken lock is forgiven (our choice: 1 s, the same
 time the lock needs to form).
+
+Two rules of ours that LAG's model has or implies (issue 30's calibration: without them a missile launched
+inside ~330 m hit in its first step, before any defence, and no manoeuvre could bleed a missile):
+- **arming** (`arming_s`, set from `WeaponsConfig.missile_arming_s` at launch): a missile cannot detonate before it
+  has flown `arming_s`, and once armed it detonates inside the kill radius only while the range is not opening: a
+  missile that reached its target before arming (passed it) does not detonate on the way out. It flies on, and is
+  lost by the opening rule unless it turns back. Real short-range missiles have a minimum range for the same
+  reason (fuze arming). A defender thus has `arming_s` (10 agent steps) to defend even against a point-blank
+  shot, which before hit in its first step.
+- **turn drag** (LAG's `MissileSimulator.S`): the drag area grows with the missile's turn rates, S = pi (d/2)^2 +
+  |(sin theta_dot, sin phi_dot)| d L with the rates in rad/s of the previous step, so a target that makes the
+  missile turn hard bleeds its energy (at 30 g and 500 m/s, phi_dot 0.59 rad/s: 17x the frontal area).
+  `induced_drag_scale` scales the second term (0: frontal area only, the model before issue 30).
 """
 
 from __future__ import annotations
@@ -40,6 +53,11 @@ class MissileConfig:
     opening_limit_s: float = 5.0  # a miss once the range has grown on every step of this long
     navigation_gain: float = 3.0  # K(t) = gain * (life - t) / life
     lock_break_tolerance_s: float = 1.0  # our choice: a broken lock is forgiven this long
+    induced_drag_scale: float = 1.0  # LAG's turn-rate drag area (module docstring); 0 = frontal area only
+
+    def __post_init__(self):
+        if self.induced_drag_scale < 0:
+            raise ValueError(f"MissileConfig.induced_drag_scale must be >= 0, got {self.induced_drag_scale}")
 
     @property
     def thrust_n(self) -> float:
@@ -55,9 +73,19 @@ class Missile:
     angle measured clockwise from north).
     """
 
-    def __init__(self, id: int, launcher: str, position_m, velocity_mps, config: MissileConfig | None = None):
+    def __init__(
+        self,
+        id: int,
+        launcher: str,
+        position_m,
+        velocity_mps,
+        config: MissileConfig | None = None,
+        arming_s: float = 0.0,
+    ):
         self.id, self.launcher = id, launcher
         self.config = config or MissileConfig()
+        self.arming_s = float(arming_s)
+        self.rates = (0.0, 0.0)  # (theta_dot, phi_dot) of the last step, rad/s: the turn drag's input
         self._pos = [float(v) for v in position_m]
         self._vel = [float(v) for v in velocity_mps]
         self.time_s = 0.0
@@ -67,9 +95,16 @@ class Missile:
         self.last_range_m = math.inf
 
     @classmethod
-    def launch(cls, id: int, launcher: str, position_m, velocity_mps, config: MissileConfig) -> Missile:
-        """A missile leaving the launcher with its position and velocity (LAG: no launch kick)."""
-        return cls(id, launcher, position_m, velocity_mps, config)
+    def launch(
+        cls, id: int, launcher: str, position_m, velocity_mps, config: MissileConfig, arming_s: float = 0.0
+    ) -> Missile:
+        """A missile leaving the launcher with its position and velocity (LAG: no launch kick), armed after
+        `arming_s` of flight."""
+        return cls(id, launcher, position_m, velocity_mps, config, arming_s)
+
+    @property
+    def armed(self) -> bool:
+        return self.time_s >= self.arming_s - 1e-9
 
     @property
     def position_m(self) -> np.ndarray:
@@ -116,7 +151,7 @@ class Missile:
         self._integrate(dt, target_position_m, target_velocity_mps)
         self.time_s += dt
         distance = self.range_to(target_position_m)
-        if distance < cfg.kill_radius_m:
+        if distance < cfg.kill_radius_m and self.armed and distance <= self.last_range_m:
             self.result = HIT
             return self.result
         self.opening_s = self.opening_s + dt if distance > self.last_range_m else 0.0
@@ -147,11 +182,17 @@ class Missile:
         thrust = cfg.thrust_n if self.time_s < cfg.burn_s else 0.0
         mass = cfg.mass_kg - cfg.mass_flow_kgps * min(self.time_s, cfg.burn_s)
         rho = 1.225 * math.exp(-max(pz, 0.0) / 9300.0)  # LAG's exponential atmosphere
-        drag = 0.5 * cfg.drag_coefficient * (math.pi * (cfg.diameter_m / 2) ** 2) * rho * speed * speed
+        area = math.pi * (cfg.diameter_m / 2) ** 2
+        if cfg.induced_drag_scale:
+            theta_rate, phi_rate = self.rates
+            turning = math.hypot(math.sin(theta_rate), math.sin(phi_rate))
+            area += cfg.induced_drag_scale * turning * cfg.diameter_m * cfg.length_m
+        drag = 0.5 * cfg.drag_coefficient * area * rho * speed * speed
         nx = (thrust - drag) / (mass * G)
         speed_dot = G * (nx - math.sin(theta))
         phi_dot = G * ny / (speed * max(cos_theta, 1e-3))
         theta_dot = G * (nz - cos_theta) / speed
+        self.rates = (theta_dot, phi_dot)
         speed = max(speed + speed_dot * dt, 0.0)
         phi += phi_dot * dt
         theta = max(-math.pi / 2, min(math.pi / 2, theta + theta_dot * dt))

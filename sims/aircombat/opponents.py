@@ -5,10 +5,16 @@ ownship's, because the env masks the pilot's option exactly like the agent's.
 - EVADER (Easy): no weapons. Weaves away from an attacker in its rear hemisphere, pursues otherwise.
 - REACTIVE (Medium): lead pursuit; fires from a valid lock inside 9 km at most every 20 s, guns in the
   envelope, defends against a missile inside 600 m and beams missiles inside 6 km.
-- PURSUER (Hard): aggressive lead pursuit at full afterburner, fires from any valid lock (14 km) every 5 s,
-  guns, defends. A substitute for the paper's learned pursuer (He et al. 2023), whose weights are not
-  public. Hard flies our own learned pursuer by default (`learned_pilot.LearnedPilot`, trained by
-  experiments.opponent); "hard-scripted" keeps this one.
+- PURSUER (Hard): aggressive lead pursuit at full afterburner, fires from any valid lock (14 km) every 4 s,
+  guns, defends with countermeasures and never beams (beaming breaks its own lock). A substitute for the paper's
+  learned pursuer (He et al. 2023), whose weights are not public. Hard flies it: our own learned pursuer
+  ("hard-learned", `learned_pilot.LearnedPilot`, trained by experiments.opponent) measured weaker (issue 30).
+- EXPERT: the strongest ownship we compose from these pieces, a reference that learns nothing
+  (experiments.references): lead pursuit that keeps the lock, a missile from a lock inside 14 km every 5 s, the
+  gun, countermeasures, ground and collision avoidance (the ripple of two and beaming measured weaker: below).
+
+Every armed pilot breaks off when closing inside `break_off_range_m + closure * break_off_s` (issue 30: collisions
+ended 5-8 of 12 scripted Medium episodes, which no rule of the paper rewards).
 
 `make_pilot` builds the pilot a scenario names: a scripted one, a learned one, or a uniform mix of both kinds
 drawn per episode (`PilotMix`, experiments.opponent's fictitious self-play).
@@ -48,6 +54,10 @@ class PilotConfig:
     fire_gun: bool = False
     use_countermeasures: bool = False
     beam_range_m: float = 0.0  # turn the missile onto the beam when it is inside this range (0 = never)
+    ripple: int = 1  # missiles per salvo: after the first, one more at every valid step until `ripple` are out
+    # closing inside break_off_range_m + closure * break_off_s: turn and climb or dive away (0, 0 = never)
+    break_off_range_m: float = 0.0
+    break_off_s: float = 0.0
 
 
 EVADER = PilotConfig("evader", cruise_speed_mps=230.0, evade_when_pursued=True)
@@ -60,9 +70,27 @@ REACTIVE = PilotConfig(
     fire_gun=True,
     use_countermeasures=True,
     beam_range_m=6000.0,
+    break_off_range_m=200.0,
+    break_off_s=2.0,
 )
 PURSUER = PilotConfig(
     "pursuer",
+    cruise_speed_mps=280.0,
+    pursuit_speed_mps=300.0,
+    lead_time_s=0.5,
+    lead_time_max_s=2.5,
+    fire_missiles=True,
+    max_launch_range_m=14_000.0,
+    launch_interval_s=4.0,
+    fire_gun=True,
+    use_countermeasures=True,
+    break_off_range_m=200.0,
+    break_off_s=2.0,
+)
+# measured on the validation episodes (issue 30): beaming a missile breaks the ownship's own lock (its missiles then
+# miss) and a two-missile ripple is wasted on countermeasures that cover the envelope, so the expert does neither
+EXPERT = PilotConfig(
+    "expert",
     cruise_speed_mps=280.0,
     pursuit_speed_mps=300.0,
     lead_time_s=0.5,
@@ -72,8 +100,10 @@ PURSUER = PilotConfig(
     launch_interval_s=5.0,
     fire_gun=True,
     use_countermeasures=True,
+    break_off_range_m=200.0,
+    break_off_s=2.0,
 )
-PILOTS = {p.name: p for p in (EVADER, REACTIVE, PURSUER)}
+PILOTS = {p.name: p for p in (EVADER, REACTIVE, PURSUER, EXPERT)}
 
 
 @dataclass(frozen=True)
@@ -97,13 +127,17 @@ class ScriptedPilot:
     observes = False  # reads the view's geometry, never its observation vector
 
     def __init__(self, config: PilotConfig):
+        if config.ripple < 1:
+            raise ValueError(f"PilotConfig.ripple must be >= 1, got {config.ripple}")
         self.config = config
         self.weave_sign = 1.0
         self.last_launch_s = -math.inf
+        self.salvo_left = 0
 
     def reset(self, rng: np.random.Generator) -> None:
         self.weave_sign = 1.0 if rng.random() < 0.5 else -1.0
         self.last_launch_s = -math.inf
+        self.salvo_left = 0
 
     def act(self, view: PilotView) -> tuple[int, np.ndarray]:
         """One agent step: the option requested and (4,) FCS commands."""
@@ -115,13 +149,13 @@ class ScriptedPilot:
             return DEFENSE
         if cfg.fire_gun and mask[GUN]:
             return GUN
-        if (
-            cfg.fire_missiles
-            and mask[MISSILE]
-            and view.rel.range_m <= cfg.max_launch_range_m
-            and view.time_s - self.last_launch_s >= cfg.launch_interval_s
-        ):
-            self.last_launch_s = view.time_s
+        if not (cfg.fire_missiles and mask[MISSILE] and view.rel.range_m <= cfg.max_launch_range_m):
+            return NOOP
+        if self.salvo_left > 0:  # the rest of a ripple: one more at every valid step
+            self.salvo_left -= 1
+            return MISSILE
+        if view.time_s - self.last_launch_s >= cfg.launch_interval_s:
+            self.last_launch_s, self.salvo_left = view.time_s, cfg.ripple - 1
             return MISSILE
         return NOOP
 
@@ -129,6 +163,12 @@ class ScriptedPilot:
         cfg, own, target = self.config, view.own, view.target
         if ap.near_floor(own, view.floor_m):
             return ap.recover(own)
+        rel = view.rel
+        if rel.closure_mps > 0 and rel.range_m < cfg.break_off_range_m + rel.closure_mps * cfg.break_off_s:
+            # break off: turn the target onto the beam on the far side and leave its altitude
+            bearing = math.atan2(target.position_m[1] - own.position_m[1], target.position_m[0] - own.position_m[0])
+            climb = -600.0 if rel.dz_m > 0 else 600.0
+            return ap.hold(own, bearing - rel.side * math.pi / 2, own.altitude_m + climb, cfg.pursuit_speed_mps)
         incoming = view.incoming
         if cfg.beam_range_m > 0 and incoming is not None and incoming.range_to(own.position_m) < cfg.beam_range_m:
             # beam: fly perpendicular to the missile's line of sight, which maximizes its LOS rate

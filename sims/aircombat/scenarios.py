@@ -119,12 +119,22 @@ class ScenarioConfig:
 
 NO_WEAPONS = WeaponsConfig(missiles_enabled=False, gun_enabled=False, countermeasures_enabled=False)
 
-# Easy: pursuit geometry, the ownship 2-3 km behind an unarmed evader flying roughly the same way.
+# Easy: pursuit geometry, the ownship 3-5 km behind an unarmed evader, the evader 0.3-0.8 rad off its nose and
+# heading 0.4-1.0 rad away, mirrored at random: the ownship must turn onto the evader's tail before it can lock.
+# Calibrated against references that learn nothing (issue 30): at the former geometry (`EASY_CLOSE`) the start sat
+# inside the lock cone and a uniformly random ownship won 12 of 12.
 EASY = ScenarioConfig(
     "easy",
-    Geometry(range_m=(2000.0, 3000.0), bearing_rad=(-0.2, 0.2), heading_offset_rad=(-0.3, 0.3)),
+    Geometry(range_m=(3000.0, 5000.0), bearing_rad=(0.3, 0.8), heading_offset_rad=(0.4, 1.0), mirror=True),
     opponent=EVADER,
     opponent_weapons=NO_WEAPONS,
+)
+# the former Easy: 2-3 km behind with the evader inside the lock cone, won by chance more often than not; kept as a
+# cheap probe (the CI's air-combat learning test: a policy learns to win it faster than chance)
+EASY_CLOSE = replace(
+    EASY,
+    name="easy-close",
+    geometry=Geometry(range_m=(2000.0, 3000.0), bearing_rad=(-0.2, 0.2), heading_offset_rad=(-0.3, 0.3)),
 )
 # Medium: neutral start with opposite headings, laterally offset so the jets pass and merge after ~one turn.
 MEDIUM = ScenarioConfig(
@@ -138,8 +148,10 @@ MEDIUM = ScenarioConfig(
     ),
     opponent=REACTIVE,
 )
-# Hard: neutral start with an immediate merge (head-on) against our learned pursuer (paper Sec. IV-B: a pursuer
-# "pre-trained and fixed"; ours is trained by experiments.opponent and shipped as LEARNED_PURSUER).
+# Hard: neutral start with an immediate merge (head-on) against the scripted armed pursuer. The paper's is a learned
+# pursuer "pre-trained and fixed"; ours (experiments.opponent, shipped as LEARNED_PURSUER, "hard-learned") never fired
+# a missile on the test episodes and the expert ownship beat it more often than the scripted one (issue 30), so Hard
+# flies the stronger of the two until a retrained one beats it.
 LEARNED_PURSUER = "learned_pursuer.npz"
 HARD = ScenarioConfig(
     "hard",
@@ -151,16 +163,17 @@ HARD = ScenarioConfig(
         mirror=True,
     ),
     opponent=PURSUER,
-    opponent_policy=LEARNED_PURSUER,
 )
-# Hard's geometry against the scripted armed pursuer (the Hard of the project before the learned one)
-HARD_SCRIPTED = replace(HARD, name="hard-scripted", opponent_policy=None)
-SCENARIOS = {s.name: s for s in (EASY, MEDIUM, HARD, HARD_SCRIPTED)}
+# Hard's geometry against our learned pursuer
+HARD_LEARNED = replace(HARD, name="hard-learned", opponent_policy=LEARNED_PURSUER)
+# the same scenario as HARD under its former name (runs and sweeps written before issue 30 name it)
+HARD_SCRIPTED = replace(HARD, name="hard-scripted")
+SCENARIOS = {s.name: s for s in (EASY, MEDIUM, HARD, HARD_SCRIPTED, HARD_LEARNED, EASY_CLOSE)}
 
 
 def get_scenario(scenario: str | ScenarioConfig) -> ScenarioConfig:
-    """A scenario by name ("easy", "medium", "hard", "hard-scripted") or a config passed through; anything else
-    is an error."""
+    """A scenario by name (`SCENARIOS`: "easy", "medium", "hard", "hard-scripted", "hard-learned", "easy-close") or a
+    config passed through; anything else is an error."""
     if isinstance(scenario, ScenarioConfig):
         return scenario
     if isinstance(scenario, str) and scenario.lower() in SCENARIOS:

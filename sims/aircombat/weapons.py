@@ -43,6 +43,18 @@ class WeaponsConfig:
     gun_damage_per_step: float = 0.2
     # a countermeasure neutralizes a missile only within twice its kill radius of the defender (paper Sec. IV-B)
     countermeasure_radius_m: float = 600.0
+    # paper Sec. IV-B: countermeasures "can neutralize an incoming missile within their effective envelope": our
+    # reading is a chance, drawn from the episode's seeded generator (a sure one defeated every missile, so no
+    # missile could ever win against a pilot that defends; issue 30)
+    countermeasure_success: float = 0.75
+    # our reading of "effective only within a circular envelope": one countermeasure acts on every missile inside
+    # the envelope, each defeated with `countermeasure_success` (a chaff or flare cloud); False: the nearest only.
+    # With the nearest only, a salvo's missiles (~25-150 m apart) outran one defence per step: a uniformly random
+    # ownship dumping its five missiles at the merge won 78 % of the Hard geometry (issue 30)
+    countermeasure_covers_envelope: bool = True
+    # our rule (a fuze's arming time): a missile cannot detonate in its first `missile_arming_s` of flight, so a
+    # launch at point-blank range is not a sure kill before any defence (missile.py)
+    missile_arming_s: float = 1.0
 
     def __post_init__(self):
         for name in ("missiles", "countermeasures"):
@@ -50,6 +62,12 @@ class WeaponsConfig:
                 raise ValueError(f"WeaponsConfig.{name} must be >= 0, got {getattr(self, name)}")
         if not 0 < self.gun_damage_per_step <= 1:
             raise ValueError(f"WeaponsConfig.gun_damage_per_step must be in (0, 1], got {self.gun_damage_per_step}")
+        if not 0.0 <= self.countermeasure_success <= 1.0:
+            raise ValueError(
+                f"WeaponsConfig.countermeasure_success must be in [0, 1], got {self.countermeasure_success}"
+            )
+        if self.missile_arming_s < 0:
+            raise ValueError(f"WeaponsConfig.missile_arming_s must be >= 0, got {self.missile_arming_s}")
         if self.gun_min_range_m >= self.gun_max_range_m:
             raise ValueError("WeaponsConfig.gun_min_range_m must be below gun_max_range_m")
 
@@ -110,6 +128,16 @@ def threatening_missile(missiles: list[Missile], defender: str, position_m: np.n
     return best
 
 
+def missiles_in_envelope(missiles: list[Missile], defender: str, position_m: np.ndarray, radius_m: float) -> list:
+    """Every active missile aimed at `defender` within `radius_m`, nearest first."""
+    inside = [
+        (missile.range_to(position_m), missile.id, missile)
+        for missile in missiles
+        if missile.active and missile.launcher != defender
+    ]
+    return [missile for distance, _, missile in sorted(inside) if distance <= radius_m]
+
+
 def action_mask(arsenal: Arsenal, rel: Relative, threat: Missile | None, time_s: float) -> np.ndarray:
     """(4,) bool: which options are valid now (NoOp always is)."""
     cfg = arsenal.config
@@ -127,12 +155,14 @@ def action_mask(arsenal: Arsenal, rel: Relative, threat: Missile | None, time_s:
 @dataclass(frozen=True)
 class OptionOutcome:
     """What executing an option did: the option actually executed (NoOp if the request was invalid),
-    a launched missile, whether the gun killed the target, the missile a countermeasure defeated."""
+    a launched missile, whether the gun killed the target, the missiles a countermeasure defeated and those it
+    acted on in vain."""
 
     executed: int
     launched: Missile | None = None
     gun_kill: bool = False
-    defeated: Missile | None = None
+    defeated: tuple[Missile, ...] = ()
+    failed: tuple[Missile, ...] = ()
 
 
 def execute_option(
@@ -146,8 +176,15 @@ def execute_option(
     threat: Missile | None,
     time_s: float,
     next_missile_id: int,
+    rng: np.random.Generator | None = None,
+    envelope: tuple[Missile, ...] | list[Missile] = (),
 ) -> OptionOutcome:
-    """Carry out `option` for the aircraft called `name` if `mask` allows it, updating both arsenals."""
+    """Carry out `option` for the aircraft called `name` if `mask` allows it, updating both arsenals.
+
+    A countermeasure acts on `threat` (the nearest missile in the envelope) and, if `countermeasure_covers_envelope`,
+    on the other missiles of `envelope` too. `rng` (the episode's generator) draws, per missile in that order,
+    whether it is defeated when `countermeasure_success` < 1; it is drawn only then, so sure countermeasures draw
+    nothing."""
     option = int(option)
     if not 0 <= option < NUM_OPTIONS:
         raise ValueError(f"discrete option must be in [0, {NUM_OPTIONS}), got {option}")
@@ -159,7 +196,8 @@ def execute_option(
         arsenal.missiles_left -= 1
         arsenal.missiles_fired += 1
         arsenal.last_launch_s = time_s
-        missile = Missile.launch(next_missile_id, name, position_m, velocity_mps, arsenal.config.missile)
+        cfg = arsenal.config
+        missile = Missile.launch(next_missile_id, name, position_m, velocity_mps, cfg.missile, cfg.missile_arming_s)
         return OptionOutcome(MISSILE, launched=missile)
     if option == GUN:
         arsenal.gun_hits += 1
@@ -169,9 +207,18 @@ def execute_option(
         return OptionOutcome(GUN, gun_kill=killed)
     arsenal.countermeasures_left -= 1
     arsenal.countermeasures_used += 1
-    arsenal.countermeasures_effective += 1
-    threat.result = DEFEATED
-    return OptionOutcome(DEFENSE, defeated=threat)
+    cfg = arsenal.config
+    targets = [threat, *(m for m in envelope if m is not threat)] if cfg.countermeasure_covers_envelope else [threat]
+    if cfg.countermeasure_success < 1.0 and rng is None:
+        raise ValueError("execute_option: a countermeasure that can fail needs the episode's rng")
+    defeated, failed = [], []
+    for missile in targets:
+        works = cfg.countermeasure_success >= 1.0 or rng.random() < cfg.countermeasure_success
+        (defeated if works else failed).append(missile)
+    for missile in defeated:
+        missile.result = DEFEATED
+    arsenal.countermeasures_effective += bool(defeated)
+    return OptionOutcome(DEFENSE, defeated=tuple(defeated), failed=tuple(failed))
 
 
 def shots_per_elimination(arsenal: Arsenal, success: bool, killed_by: str) -> float:

@@ -225,17 +225,21 @@ LEARNING_EPISODES = 64
 @pytest.mark.background(seconds=151)
 @pytest.mark.learning
 @pytest.mark.timeout(900)
-def test_tart_learns_to_win_faster_than_the_untrained_policy_on_a_short_easy(tmp_path):
-    """Easy with a 150-step horizon (15 s: a random ownship needs ~108 steps to its kill at the full horizon, so a
+def test_tart_learns_to_win_faster_than_the_untrained_policy_on_a_short_easy_close(tmp_path):
+    """`easy-close` (Easy before issue 30's calibration: the evader starts inside the lock cone, so chance wins
+    often) with a 150-step horizon (15 s: a random ownship needs ~108 steps to its kill at the full horizon, so a
     third of the untrained episodes time out), no curriculum, 2 seeds x 8 envs, 24,576 env steps per seed; test
     success (64 sampled episodes per seed, test pool) of each seed's best validation checkpoint against the same
     seeds' untrained policy on the same episodes. Development machine (2-core AMD EPYC), seeds 0 / 1 run alone
     with 64 validation episodes: untrained 0.69 / 0.84 (validation pool), after 12k and 24k steps 0.83, 0.94 /
     0.86, 0.86, test of the best 0.94 / 0.94; this test: untrained 0.719 0.875, trained 0.938 0.938 (mean
     +0.141; with a third seed, the earlier setting, untrained 0.719 0.875 0.922, trained 0.938 0.953 0.875, mean
-    +0.083). Easy is nearly solved by chance, so the margin asked is small (0.03)."""
+    +0.083). Under issue 30's rules (arming, turn drag; the rest does not apply to an unarmed evader), 2-core AMD
+    EPYC, 2026-12-21: untrained 0.609 0.797, trained 0.859 0.812 (mean +0.133). easy-close is nearly solved by
+    chance, so the margin asked is small (0.03); the calibrated Easy needs a longer run than CI has (issue 30)."""
     config = preset_config(
         "tiny",
+        scenario="easy-close",
         seeds=LEARNING_SEEDS,
         curriculum=False,
         max_steps=150,

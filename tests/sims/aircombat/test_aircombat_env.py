@@ -187,6 +187,9 @@ def test_scenario_start_geometries():
     for seed in range(5):
         _, info = AirCombatEnv("easy").reset(seed=seed)
         distance, off, gap = rel_geometry(info)
+        assert 3000 <= distance <= 5100 and 0.28 < off < 0.82 and 0.38 < gap < 1.02  # behind, off the nose
+        _, info = AirCombatEnv("easy-close").reset(seed=seed)
+        distance, off, gap = rel_geometry(info)
         assert 2000 <= distance <= 3100 and off < 0.25 and gap < 0.35  # behind the opponent, same way
         _, info = AirCombatEnv("medium").reset(seed=seed)
         distance, off, gap = rel_geometry(info)

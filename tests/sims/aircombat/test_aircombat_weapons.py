@@ -166,7 +166,7 @@ def test_lock_needs_one_second_inside_the_cone_and_range():
 
 
 def test_countermeasure_only_within_600_m_and_budgets_are_not_spent_on_invalid_requests():
-    cfg = WeaponsConfig()
+    cfg = WeaponsConfig(countermeasure_success=1.0)  # sure: the envelope alone decides (test_aircombat_rules: chance)
     me, enemy = Arsenal.full(cfg), Arsenal.full(cfg)
     own = aircraft([0, 0, 6000], [250, 0, 0])
     rel = geometry(own, aircraft([5000, 0, 6000], [250, 0, 0]))

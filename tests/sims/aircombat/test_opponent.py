@@ -241,7 +241,8 @@ def test_a_file_that_disagrees_with_its_manifest_is_refused(tmp_path):
 def test_the_shipped_opponent_agrees_with_its_manifest():
     path = opponent.SHIPPED
     manifest = check_agreement(path)  # sha256, arrays, observation catalog
-    assert scenarios.HARD.opponent_policy == path.name and scenarios.HARD_SCRIPTED.opponent_policy is None
+    assert scenarios.HARD_LEARNED.opponent_policy == path.name
+    assert scenarios.HARD.opponent_policy is None and scenarios.HARD_SCRIPTED.opponent_policy is None
     for key in ("command", "config", "generations", "budget_env_steps", "commit", "strength"):
         assert key in manifest, key
     assert manifest["command"].startswith("python -m experiments.opponent")
@@ -250,7 +251,7 @@ def test_the_shipped_opponent_agrees_with_its_manifest():
     assert set(opponent.OWNSHIPS) <= set(table[f"gen{len(manifest['generations'])}"])
     policy = load_policy(path)
     assert 10_000 < policy.num_parameters < 100_000
-    assert isinstance(AirCombatEnv("hard")._pilot, LearnedPilot)
+    assert isinstance(AirCombatEnv("hard-learned")._pilot, LearnedPilot)
 
 
 @pytest.mark.e2e
