@@ -96,6 +96,7 @@ PRESETS: dict[str, dict] = {
 # fields that do not change what a run computes: they may differ between a run and its --resume
 RESUMABLE_FIELDS = (
     "resume",
+    "restart",
     "layered",
     "total_steps",
     "out_dir",

@@ -136,7 +136,7 @@ def run(config: AirCombatConfig, scenario: scenarios.ScenarioConfig | None = Non
         return make_evaluation_env(evaluated, config.seeds * episodes, pool, config.num_workers)
 
     checkpointer = checkpointing.Checkpointer(run_dir / "checkpoints")
-    resuming = config.resume and checkpointer.latest_restorable_step() is not None
+    resuming = checkpointing.resume_step(checkpointer, config.resume, config.restart) is not None
     start_chunk = checkpointer.latest_step() if resuming else 0
     host_env = StagedHostEnv(make_training_env, stage_at(schedule, start_chunk))
     try:
@@ -233,7 +233,7 @@ def parse_args(argv: list[str] | None = None) -> AirCombatConfig:
 def main(argv: list[str] | None = None) -> dict:
     """The command line (argv: sys.argv[1:] by default); a bad config exits 2, a non-finite loss or a failed
     simulator pool 1 (the checkpoints written so far are kept: --resume continues)."""
-    errors = (NonFiniteError, WorkerError, PoolTimeoutError)
+    errors = (NonFiniteError, WorkerError, PoolTimeoutError, checkpointing.NoRestorableCheckpointError)
     return config_layers.run_cli("experiments.aircombat", run, lambda: parse_args(argv), errors)
 
 

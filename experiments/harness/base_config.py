@@ -31,6 +31,8 @@ class RunConfig:
     name: str | None = None  # run directory name under out_dir (None: the experiment's, from scenario and algo)
     out_dir: str = "runs"  # parent directory of run directories
     resume: bool = False  # continue the run directory's latest checkpoint (a new run if it has none)
+    # with --resume: start over from chunk 0 when no checkpoint restores (else that stops the run, naming them)
+    restart: bool = False
     eval_every: int = 5  # chunks between validation evaluations (each one also saves a checkpoint)
     eval_episodes: int = 128  # episodes per seed of every validation
     # the PPO family's evaluation policy: the trained stochastic one, or argmax a_d and the mean a_c; the off-policy

@@ -10,10 +10,18 @@ A checkpoint that does not restore (a file truncated by a full disk or a kill ou
 so `--resume` continues from the checkpoint before it instead of failing in orbax.
 Orbax refuses zero-size arrays (the maze without background agents has int32[B, 0, 2] positions): those
 leaves are left out and rebuilt empty from the template.
+
+**Integrity**: every checkpoint carries the SHA-256 of its arrays (`integrity/sha256`: every array's path, dtype,
+shape and bytes, in the tree's order), recomputed on restore. A byte changed on disk after the save (a flipped bit,
+a garbled block: orbax itself restores such a file without a word) fails it with `CorruptCheckpointError`, and the
+checkpoint is treated as one that does not restore. Checkpoints written before the checksum (no `integrity`)
+restore unchecked. Only a failure to restore moves a checkpoint aside (not a passing MemoryError), and only where
+the caller allows it (`move_aside=False` for the analysis commands, which never change a run's checkpoints).
 """
 
 from __future__ import annotations
 
+import hashlib
 import os
 import shutil
 import sys
@@ -26,6 +34,41 @@ import numpy as np
 import orbax.checkpoint as ocp
 
 MAX_TO_KEEP = 2  # the latest checkpoint and the one before it
+INTEGRITY = "integrity"
+
+
+class CorruptCheckpointError(ValueError):
+    """A checkpoint whose arrays differ from what was saved (its checksum fails)."""
+
+
+class NoRestorableCheckpointError(RuntimeError):
+    """`--resume` of a run whose every checkpoint failed to restore: it is not started over on its own."""
+
+
+def resume_step(checkpointer: Checkpointer, resume: bool, restart: bool) -> int | None:
+    """The step a run continues from: None for a new run (no `resume`, or `resume` of a run with no checkpoint yet,
+    or `restart`). A `resume` whose checkpoints all fail to restore raises NoRestorableCheckpointError naming them,
+    unless `restart`: starting over from chunk 0 would rewrite the run's curves and numbers."""
+    if not resume:
+        return None
+    step = checkpointer.latest_restorable_step()
+    if step is None and checkpointer.unrestorable and not restart:
+        failed = "; ".join(f"{s}: {reason}" for s, reason in checkpointer.unrestorable)
+        raise NoRestorableCheckpointError(
+            f"no checkpoint in {checkpointer.directory} restores ({failed}); nothing was trained. Pass --restart "
+            "to start this run over from chunk 0 (its curves and numbers are rewritten)"
+        )
+    return step
+
+
+def digest(tree: dict) -> np.ndarray:
+    """uint8[32]: the SHA-256 of every array of `tree` (path, dtype, shape, bytes) in jax's tree order."""
+    sha = hashlib.sha256()
+    for path, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]:
+        array = np.ascontiguousarray(np.asarray(leaf))
+        sha.update(f"{jax.tree_util.keystr(path)}|{array.dtype.str}|{array.shape}|".encode())
+        sha.update(array.tobytes())
+    return np.frombuffer(sha.digest(), np.uint8).copy()
 
 
 def flatten(tree) -> dict[str, np.ndarray]:
@@ -63,44 +106,65 @@ class Checkpointer:
         options = ocp.CheckpointManagerOptions(max_to_keep=MAX_TO_KEEP, enable_async_checkpointing=False, create=True)
         self.manager = ocp.CheckpointManager(self.directory, options=options)
         self._restored = None  # (step, tree) that latest_restorable_step restored, so restore() does not repeat it
+        self.unrestorable: list[tuple[int, str]] = []  # (step, error) of the last latest_restorable_step
 
     def latest_step(self) -> int | None:
         return self.manager.latest_step()
 
-    def latest_restorable_step(self) -> int | None:
-        """The newest step that restores (None: none is left); newer ones that do not are named on stderr and moved
-        to `<directory>.unrestorable/` (kept for a look, out of orbax's way: the run saves their steps again)."""
+    def latest_restorable_step(self, move_aside: bool = True) -> int | None:
+        """The newest step that restores (None: none does); newer ones that do not are named on stderr and, with
+        `move_aside`, moved to `<directory>.unrestorable/` (kept for a look, out of orbax's way: the run saves their
+        steps again). `self.unrestorable` lists the steps that failed, with their errors."""
+        self.unrestorable = []
         for step in sorted(self.manager.all_steps(), reverse=True):
             try:
                 self._restored = (step, self.restore(step))
                 return step
+            except MemoryError:  # not the checkpoint's fault: never move a readable one aside for it
+                raise
             except Exception as error:  # orbax / tensorstore raise ValueError, JSONDecodeError, OSError, ...
-                aside = self.directory.with_name(self.directory.name + ".unrestorable") / f"{step}-{time.time_ns()}"
-                aside.parent.mkdir(parents=True, exist_ok=True)
-                shutil.move(self.directory / str(step), aside)
-                self.manager.reload()
                 first_line = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
+                reason = f"{type(error).__name__}: {first_line[:200]}"
+                self.unrestorable.append((step, reason))
+                where = "left in place"
+                if move_aside:
+                    aside = self.directory.with_name(self.directory.name + ".unrestorable") / f"{step}-{time.time_ns()}"
+                    aside.parent.mkdir(parents=True, exist_ok=True)
+                    shutil.move(self.directory / str(step), aside)
+                    self.manager.reload()
+                    where = f"moved to {aside}"
                 print(
-                    f"checkpoint {step} in {self.directory} does not restore ({type(error).__name__}: "
-                    f"{first_line[:200]}); moved to {aside}, trying the one before it",
+                    f"checkpoint {step} in {self.directory} does not restore ({reason}); {where}, trying the one "
+                    "before it",
                     file=sys.stderr,
                 )
         return None
 
     def save(self, step: int, tree: dict) -> None:
-        """Save `tree` (nested dicts of numpy arrays) as checkpoint `step`, synchronously."""
+        """Save `tree` (nested dicts of numpy arrays) as checkpoint `step`, synchronously, with its checksum."""
+        if INTEGRITY in tree:
+            raise ValueError(f"a checkpoint tree may not have the reserved key {INTEGRITY!r}")
+        tree = {**tree, INTEGRITY: {"sha256": digest(tree)}}
+        self._restored = None  # a newer checkpoint from now on: restore() defaults to the latest again
         self.manager.save(step, args=ocp.args.StandardSave(tree), force=True)
         self.manager.wait_until_finished()
 
     def restore(self, step: int | None = None) -> dict:
-        """The tree saved as `step` (default: the latest), as nested dicts of numpy arrays."""
-        step = self.latest_step() if step is None else step
+        """The tree saved as `step` (default: the one `latest_restorable_step` found, else the latest), as nested dicts
+        of numpy arrays."""
+        if step is None:
+            step = self._restored[0] if self._restored is not None else self.latest_step()
         if step is None:
             raise FileNotFoundError(f"no checkpoint in {self.directory}")
         if self._restored is not None and self._restored[0] == step:
             return self._restored[1]
-        restored = self.manager.restore(step, args=ocp.args.StandardRestore())
-        return jax.tree.map(np.asarray, restored)
+        restored = jax.tree.map(np.asarray, self.manager.restore(step, args=ocp.args.StandardRestore()))
+        integrity = restored.pop(INTEGRITY, None)
+        if integrity is not None and not np.array_equal(np.asarray(integrity["sha256"]), digest(restored)):
+            raise CorruptCheckpointError(
+                f"checkpoint {step} in {self.directory} fails its checksum: its data changed on disk after it was saved"
+            )
+        return restored
 
     def close(self) -> None:
         self.manager.close()

@@ -116,6 +116,11 @@ def _build(section: str, section_cls, fields: dict):
     unknown = sorted(set(fields) - {f.name for f in dataclasses.fields(section_cls)})
     if unknown:
         raise ConfigError(f"unknown {section} field(s) {unknown}")
+    for name, value in fields.items():  # a grid file's `num_envs = 8.0`, `use_nce = "false"`, YAML's "1e-4"
+        try:
+            check_type(section_cls, name, value)
+        except ConfigError as error:
+            raise ConfigError(f"{section}.{error}") from None
     return section_cls(**fields)
 
 
@@ -262,9 +267,14 @@ def check_run_dir(config, run_dir: Path, resumable_fields: tuple[str, ...]) -> N
     """Refuse to overwrite a run with checkpoints unless resuming; on resume the config must match the saved one
     except for `resumable_fields` (those that do not change what the run computes)."""
     has_checkpoints = checkpointing.has_checkpoints(run_dir / "checkpoints")
+    if has_checkpoints and not (run_dir / "config.json").exists():
+        raise ConfigError(
+            f"{run_dir} holds checkpoints but no config.json: the config they were trained with is unknown, so the "
+            "run can be neither resumed nor overwritten; restore its config.json, or pick another --name"
+        )
     if has_checkpoints and not config.resume:
         raise ConfigError(f"{run_dir} already holds checkpoints: pass --resume to continue it or --name for a new run")
-    if has_checkpoints and (run_dir / "config.json").exists():
+    if has_checkpoints:
         saved = read_json(run_dir / "config.json")
         for section in SECTIONS:
             saved |= {f"{section}.{key}": value for key, value in saved.pop(section, {}).items()}

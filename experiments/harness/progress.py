@@ -123,8 +123,8 @@ def restore_best_params(directory: Path, state_template):
     """The best params per seed (seed axis first) of the newest checkpoint in `directory` that restores; a
     ConfigError where none does."""
     checkpointer = checkpointing.Checkpointer(directory)
-    try:
-        if checkpointer.latest_restorable_step() is None:
+    try:  # an analysis command reads a run, never changes it: a checkpoint that fails is left where it is
+        if checkpointer.latest_restorable_step(move_aside=False) is None:
             raise ConfigError(f"no checkpoint in {directory} restores")
         progress, _ = Progress.restore(checkpointer, state_template)
     finally:

@@ -144,7 +144,7 @@ def run(config: ExperimentConfig, make_train: Callable = ppo.make_train) -> dict
     mesh = trainer.mesh
     checkpointer = checkpointing.Checkpointer(run_dir / "checkpoints")
     test_keys = seeds.seed_keys(config, 2)
-    if config.resume and checkpointer.latest_restorable_step() is not None:
+    if checkpointing.resume_step(checkpointer, config.resume, config.restart) is not None:
         progress, host_state = Progress.restore(checkpointer, trainer.template)
         state = mesh.place(mesh.pad(host_state))
         done = f"{progress.chunk} of {num_chunks} chunks done"
@@ -251,7 +251,8 @@ def parse_args(argv: list[str] | None = None) -> ExperimentConfig:
 
 def main(argv: list[str] | None = None) -> dict:
     """The command line (argv: sys.argv[1:] by default); a bad config exits 2, a non-finite loss 1."""
-    return config_layers.run_cli("experiments.maze", run, lambda: parse_args(argv), (NonFiniteError,))
+    errors = (NonFiniteError, checkpointing.NoRestorableCheckpointError)
+    return config_layers.run_cli("experiments.maze", run, lambda: parse_args(argv), errors)
 
 
 if __name__ == "__main__":

@@ -81,6 +81,7 @@ class OpponentConfig:
     out_dir: str = "runs"
     resume: bool = False  # continue: finished generations are kept, an interrupted one resumes its checkpoint
     ship: bool = False  # install the last generation as sims/aircombat/learned_pursuer.npz + .json
+    force: bool = False  # with --ship: ship a run of another preset or horizon than the default's too
     num_workers: int | None = None  # pool and duel worker processes (None: one per core; 0: in-process)
     seed: int = 0
 
@@ -95,6 +96,13 @@ def check(config: OpponentConfig) -> OpponentConfig:
         max_steps=config.max_steps,
     )
     config_layers.check_at_least(0, replays=config.replays, num_workers=config.num_workers)
+    if config.ship and not config.force and (config.preset != "default" or config.max_steps is not None):
+        raise ConfigError(
+            f"--ship replaces the shipped opponent ({SHIPPED}) and is meant for the default preset's full-horizon "
+            f"training, not --preset {config.preset}"
+            + (f" --max-steps {config.max_steps}" if config.max_steps else "")
+            + "; pass --force to ship it anyway"
+        )
     unknown = [name for name in config.scripted if name not in PILOTS]
     if unknown or not config.scripted:
         raise ConfigError(f"scripted must name scripted pilots among {sorted(PILOTS)}, got {list(config.scripted)}")

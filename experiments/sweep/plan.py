@@ -139,6 +139,22 @@ def _as_list(value, what: str) -> list:
     return values
 
 
+RESERVED = ("name", "out_dir", "resume", "restart")  # the sweep sets these per cell: a grid may not
+
+
+def _set_table(value, what: str) -> dict:
+    """A grid's `set` table (None: empty); a ConfigError naming it where it is not a table or sets a field the
+    sweep owns (each cell's name, directory and resume)."""
+    if value is None:
+        return {}
+    if not isinstance(value, dict):
+        raise ConfigError(f"{what} must be a table of fields, got {value!r}")
+    reserved = sorted(set(value) & set(RESERVED))
+    if reserved:
+        raise ConfigError(f"{what}: {reserved} are set by the sweep for every cell and cannot be set in a grid")
+    return value
+
+
 def expand(grid: dict, where: str, flags: dict, only: dict[str, tuple[str, ...]]) -> list[tuple[str, str, str, dict]]:
     """(domain, scenario, algo, given fields) of every cell of `grid`, filtered by `only` (domain / scenario /
     algo -> allowed names, empty: all), with the layers of the module docstring; ConfigError naming the key."""
@@ -148,7 +164,7 @@ def expand(grid: dict, where: str, flags: dict, only: dict[str, tuple[str, ...]]
     if not isinstance(grid.get("cells"), list) or not grid["cells"]:
         raise ConfigError(f"{where}: `cells` must be a non-empty list of tables")
     shared = {key: grid[key] for key in ("preset", "seeds", "total_steps") if key in grid}
-    shared = merge(shared, grid.get("set", {}) or {})
+    shared = merge(shared, _set_table(grid.get("set"), f"{where}: set"))
     cells, seen = [], set()
     for number, spec in enumerate(grid["cells"]):
         here = f"{where}: cells[{number}]"
@@ -169,7 +185,7 @@ def expand(grid: dict, where: str, flags: dict, only: dict[str, tuple[str, ...]]
             if (domain, scenario, algo) in seen:
                 raise ConfigError(f"{here}: cell {domain}-{scenario}-{algo} appears twice in the grid")
             seen.add((domain, scenario, algo))
-            given = merge(merge(shared, spec.get("set", {}) or {}), flags)
+            given = merge(merge(shared, _set_table(spec.get("set"), f"{here}.set")), flags)
             given |= {DOMAINS[domain].scenario_field: scenario, "algo": algo}
             cells.append((domain, scenario, algo, given))
     return cells

@@ -30,6 +30,7 @@ from __future__ import annotations
 import dataclasses
 import importlib
 import statistics
+import sys
 import time
 import traceback
 from collections.abc import Callable
@@ -66,6 +67,10 @@ class SweepConfig:
     cell_cpus: float | None = None  # CPUs per cell's Ray task (None: its preset's, sweep_ray.CELL_RESOURCES)
     cell_gpus: float | None = None  # GPUs per cell's Ray task (None: its preset's; the paper preset takes 1)
     report_only: bool = False  # run nothing, write the report of the cells finished so far
+    # fly the references that learn nothing (experiments.references) on the sweep's scenarios into the sweep
+    # directory, shown beside Table I; a file already there is kept. auto: on, except for the smoke suite and the
+    # tiny preset (their scenarios' references cost more than their cells)
+    references: Literal["auto", "on", "off"] = "auto"
 
 
 def plan(sweep: SweepConfig) -> Plan:
@@ -90,6 +95,7 @@ def run(sweep: SweepConfig, run_cell: Callable[[Cell], dict] = run_cell) -> dict
     """Plan, run every cell not finished (a failure recorded, the others go on), write sweep.json and the report;
     returns {"cells": {id: state}, "report": report.json's content}. `run_cell` runs one cell on the local path."""
     the_plan = plan(sweep)
+    check_filters(sweep, the_plan)
     print(sweep_plan.format_plan(the_plan))
     if sweep.dry_run:
         return {"cells": {cell.id: sweep_plan.cell_state(cell)[0] for cell in the_plan.cells}, "report": None}
@@ -131,10 +137,50 @@ def run(sweep: SweepConfig, run_cell: Callable[[Cell], dict] = run_cell) -> dict
         done(cell, attempt(cell, run_cell), began)
         cell_seconds.append(time.perf_counter() - began)
     states = write_state(the_plan)
+    if wants_references(sweep):
+        write_references(the_plan)
     report = sweep_report.write_report(the_plan)
     failed = [cell for cell, state in states.items() if state == "failed"]
     print(f"wrote {the_plan.directory}/report.md" + (f"; failed cells: {', '.join(failed)}" if failed else ""))
     return {"cells": states, "report": report}
+
+
+def check_filters(sweep: SweepConfig, the_plan: Plan) -> None:
+    """A name in --domains / --scenarios / --algos that matches no cell of the grid is a typo: named, not dropped."""
+    grid = sweep_plan.load_grid(Path(sweep.grid)) if sweep.grid is not None else sweep_plan.SUITES[sweep.suite]
+    everything = sweep_plan.expand(grid, "grid", {}, {"domain": (), "scenario": (), "algo": ()})
+    for index, (flag, names) in enumerate(
+        (("domains", sweep.domains), ("scenarios", sweep.scenarios), ("algos", sweep.algos))
+    ):
+        known = {cell[index] for cell in everything}
+        unknown = [name for name in names if name not in known]
+        if unknown:
+            raise ConfigError(f"--{flag}: {unknown} match no cell of the grid (it has {sorted(known)})")
+
+
+def wants_references(sweep: SweepConfig) -> bool:
+    if sweep.references != "auto":
+        return sweep.references == "on"
+    return not (sweep.grid is None and sweep.suite == "smoke") and sweep.preset != "tiny"
+
+
+def write_references(the_plan: Plan) -> None:
+    """`references_<domain>.json` in the sweep directory for every domain of the plan that has none yet."""
+    for domain in dict.fromkeys(cell.domain for cell in the_plan.cells):
+        path = the_plan.directory / f"references_{domain}.json"
+        if path.exists():
+            continue
+        scenarios = tuple(dict.fromkeys(cell.scenario for cell in the_plan.cells if cell.domain == domain))
+        print(f"references that learn nothing, {domain}: {', '.join(scenarios)}")
+        if domain == "aircombat":
+            from experiments.references import aircombat as references
+
+            table = references.measure_aircombat(scenarios, episodes=64)
+        else:
+            from experiments.references import maze as references
+
+            table = references.measure_maze(scenarios, episodes=1024)
+        reporting.write_json({"config": {"domain": domain, "scenarios": scenarios}, "table": table}, path)
 
 
 def attempt(cell: Cell, run_cell: Callable[[Cell], dict]) -> Exception | None:
@@ -185,9 +231,15 @@ def write_state(the_plan: Plan) -> dict[str, str]:
 
 
 def main(argv: list[str] | None = None) -> dict:
-    """The command line; a bad grid or field exits 2 naming it, before any cell runs."""
+    """The command line; a bad grid or field exits 2 naming it, before any cell runs; a sweep with a failed cell
+    exits 1 after the others ran and the report was written."""
     sweep = tyro.cli(SweepConfig, args=argv, description=__doc__)
-    return config_layers.run_cli("experiments.sweep", run, lambda: sweep, (ConfigError,))
+    result = config_layers.run_cli("experiments.sweep", run, lambda: sweep, (ConfigError,))
+    failed = [cell for cell, state in result["cells"].items() if state == "failed"]
+    if failed:
+        print(f"experiments.sweep: {len(failed)} cell(s) failed: {', '.join(failed)}", file=sys.stderr)
+        raise SystemExit(1)
+    return result
 
 
 if __name__ == "__main__":

@@ -174,9 +174,12 @@ class AirCombatEnv(gym.Env):
             raise ValueError(f"AirCombatEnv a_c must have shape (4,), got {a_c.shape}")
         if not math.isfinite(a_c.sum()):
             raise ValueError(f"AirCombatEnv a_c must be finite, got {a_c}")
-        option = int(option)
+        # an integer option: a float, a bool or a string is refused, not truncated by int() (1.7 would fire a missile)
+        if isinstance(option, bool | np.bool_) or not isinstance(option, int | np.integer):
+            raise ValueError(f"AirCombatEnv a_d must be an integer option, got {option!r} ({type(option).__name__})")
         if not 0 <= option < weapons.NUM_OPTIONS:
             raise ValueError(f"AirCombatEnv a_d must be in [0, {weapons.NUM_OPTIONS}), got {option}")
+        option = int(option)
         return option, a_c
 
     def _execute(self, side: _Side, other: _Side, option, mask, threat, time_s, events) -> weapons.OptionOutcome:

@@ -112,6 +112,8 @@ class EnvPool:
         timeout_s: float = 60.0,
         start_timeout_s: float = 120.0,
     ):
+        if num_envs < 1:
+            raise ValueError(f"an EnvPool needs num_envs >= 1, got {num_envs}")
         if not 0 <= num_workers <= num_envs:
             raise ValueError(f"need 0 <= num_workers <= num_envs, got {num_workers} workers for {num_envs} envs")
         probe = env_fn()  # the spaces size the shared arrays before any worker exists
@@ -202,6 +204,13 @@ class EnvPool:
         want = ((self.num_envs,), (self.num_envs, self.action_dim))
         if (a_d.shape, a_c.shape) != want:
             raise ValueError(f"need a_d and a_c of shapes {want}, got {a_d.shape} and {a_c.shape}")
+        if a_d.dtype.kind not in "iu":  # a float a_d (a NaN read as -2**63, 1.7 as 1) is a caller's bug: named
+            whole = a_d.dtype.kind == "f" and bool(np.all(np.isfinite(a_d))) and bool(np.all(a_d == np.round(a_d)))
+            if not whole:
+                bad = a_d[~(np.isfinite(a_d) & (a_d == np.round(a_d)))] if a_d.dtype.kind == "f" else a_d
+                example = bad.flat[0].item()
+                raise ValueError(f"a_d must hold integer options, got {a_d.dtype} values such as {example!r}")
+            a_d = a_d.astype(np.int64)
         arrays = self._arrays
         arrays["a_d"][:], arrays["a_c"][:] = a_d, a_c
         with self._guard("step"):

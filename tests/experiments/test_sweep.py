@@ -104,6 +104,11 @@ def test_the_same_sweep_as_ray_tasks_gives_the_same_numbers(sweep_smoke, tmp_pat
         (GRID + "[[cells]]\ndomain = 'maze'\nscenario = 'easy'\nalgo = 'hppo'\n", "maze-easy-hppo appears twice"),
         (GRID.replace("eval_episodes = 4", "train = { learning_rate = inf }"), "train: learning_rate must be finite"),
         ("cells = [", "does not parse"),
+        # issue 33: wrong types inside a section, a `set` that is no table, fields the sweep owns
+        (GRID.replace("eval_episodes = 4", "train = { num_envs = 8.0 }"), "train.num_envs must be int, got 8.0"),
+        (GRID.replace("eval_episodes = 4", 'train = { use_nce = "false" }'), "train.use_nce must be bool, got 'false'"),
+        (GRID.replace("[set]\neval_episodes = 4\n", "set = 5\n"), "set must be a table of fields, got 5"),
+        (GRID.replace("eval_episodes = 4", 'out_dir = "elsewhere"'), "['out_dir'] are set by the sweep"),
     ],
 )
 def test_a_bad_grid_is_named_before_anything_runs(text, message, tmp_path):
@@ -112,6 +117,33 @@ def test_a_bad_grid_is_named_before_anything_runs(text, message, tmp_path):
         sweep.run(config, run_cell=lambda cell: pytest.fail("a cell ran"))
     assert message in str(error.value) and "grid.toml" in str(error.value)
     assert not (tmp_path / "runs").exists()
+
+
+def test_a_yaml_string_where_a_number_belongs_and_a_filter_typo_are_named(tmp_path):
+    yaml_grid = (
+        "preset: tiny\ncells:\n  - {domain: maze, scenario: easy, algo: hppo, set: {train: {learning_rate: 1e-4}}}\n"
+    )
+    config = sweep.SweepConfig(grid=str(write_grid(tmp_path, yaml_grid, "mine.yaml")), out_dir=str(tmp_path))
+    with pytest.raises(ConfigError, match="train.learning_rate must be float, got '1e-4'"):  # PyYAML reads a string
+        sweep.run(config, run_cell=lambda cell: pytest.fail("a cell ran"))
+    typo = sweep.SweepConfig(grid=str(write_grid(tmp_path)), out_dir=str(tmp_path), algos=("hppo", "tartnorep"))
+    with pytest.raises(ConfigError, match=r"--algos: \['tartnorep'\] match no cell"):
+        sweep.run(typo, run_cell=lambda cell: pytest.fail("a cell ran"))
+
+
+def test_a_sweep_with_a_failed_cell_exits_1_after_the_others(tmp_path, monkeypatch, capsys):
+    ran = []
+
+    def attempt(cell, run_cell):  # stands in for training: one cell fails, the others "run"
+        ran.append(cell.id)
+        return RuntimeError("boom") if cell.id == "maze-easy-hppo" else None
+
+    monkeypatch.setattr(sweep, "attempt", attempt)
+    monkeypatch.setattr(sweep.sweep_report, "write_report", lambda plan: {})
+    with pytest.raises(SystemExit) as stopped:
+        sweep.main(["--grid", str(write_grid(tmp_path)), "--out-dir", str(tmp_path), "--references", "off"])
+    assert stopped.value.code == 1 and "1 cell(s) failed: maze-easy-hppo" in capsys.readouterr().err
+    assert ran == CELLS
 
 
 def test_yaml_grids_dry_run_filters_and_the_command_line_layer(tmp_path, capsys):

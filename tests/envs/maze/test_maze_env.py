@@ -219,3 +219,25 @@ def test_long_random_rollout_stays_finite_and_on_free_or_penetrated_cells():
     inside_wall = vector[..., maze.VECTOR_FEATURES.index("inside_wall")] == 1.0
     active = vector[..., maze.VECTOR_FEATURES.index("penetration_active")] == 1.0
     assert (~inside_wall | active).all()
+
+
+@pytest.mark.parametrize(
+    "action, message",
+    [
+        ((jnp.int32(0), jnp.zeros(3)), "a_c must be a float \\(2,\\) heading, got float32\\[3\\]"),
+        ((jnp.int32(0), jnp.zeros(1)), "a_c must be a float \\(2,\\) heading"),
+        ((jnp.int32(0), jnp.float32(0.5)), "a_c must be a float \\(2,\\) heading, got float32\\[\\]"),
+        ((jnp.zeros(2, jnp.int32), jnp.zeros(2)), "a_d must be one integer option, got int32\\[2\\]"),
+        ((1.7, jnp.zeros(2)), "a_d must be one integer option, got float32\\[\\]"),
+        ((jnp.float32(jnp.nan), jnp.zeros(2)), "a_d must be one integer option"),
+        (jnp.zeros(3), "must be a pair"),
+    ],
+)
+def test_a_malformed_action_is_refused_at_trace_time(action, message):
+    """Issue 33: these ran (a (3,) heading, a_d 1.7 as Penetration, a NaN a_d) or failed deep inside JAX."""
+    env, params = maze.make("easy")
+    _, state = env.reset(jax.random.key(0), params)
+    with pytest.raises(ValueError, match=message):
+        env.step(jax.random.key(1), state, action, params)
+    with pytest.raises(ValueError, match=message):  # the same under jit: shapes and dtypes are known when tracing
+        jax.jit(env.step)(jax.random.key(1), state, action, params)

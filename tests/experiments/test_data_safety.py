@@ -1,0 +1,149 @@
+"""Issue 33's findings on data that is lost or silently wrong, each written to fail on the code before it: a corrupt
+checkpoint restoring silently, `--resume` of a run without config.json, a run whose every checkpoint fails starting
+over from chunk 0, and the analysis commands moving checkpoints aside."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from experiments import maze as experiment
+from experiments.harness import checkpointing, reporting
+from experiments.harness.progress import restore_best_params
+
+pytestmark = pytest.mark.timeout(120)
+
+
+def save_two(directory: Path, size: int = 100_000) -> dict[int, dict]:
+    """Checkpoints 1 and 2 of random float32 data (large enough that orbax stores it raw: a flipped byte reads)."""
+    rng = np.random.default_rng(0)
+    trees = {step: {"chunk": np.asarray(step), "x": rng.normal(size=size).astype(np.float32)} for step in (1, 2)}
+    checkpointer = checkpointing.Checkpointer(directory)
+    for step, tree in trees.items():
+        checkpointer.save(step, tree)
+    checkpointer.close()
+    return trees
+
+
+def flip_a_byte(step_dir: Path) -> Path:
+    """One byte flipped in the middle of the checkpoint's largest file (what a disk or a copy can do)."""
+    largest = max((p for p in step_dir.rglob("*") if p.is_file()), key=lambda p: p.stat().st_size)
+    data = bytearray(largest.read_bytes())
+    data[len(data) // 2] ^= 0x40
+    largest.write_bytes(bytes(data))
+    return largest
+
+
+def test_a_checkpoint_with_a_flipped_byte_fails_its_checksum_and_the_one_before_is_used(tmp_path, capsys):
+    directory = tmp_path / "checkpoints"
+    trees = save_two(directory)
+    checkpointer = checkpointing.Checkpointer(directory)
+    np.testing.assert_array_equal(checkpointer.restore(2)["x"], trees[2]["x"])  # intact: bit for bit
+    checkpointer.close()
+    flip_a_byte(directory / "2")
+    checkpointer = checkpointing.Checkpointer(directory)
+    with pytest.raises(checkpointing.CorruptCheckpointError, match="checkpoint 2 .* fails its checksum"):
+        checkpointer.restore(2)
+    assert checkpointer.latest_restorable_step() == 1
+    assert "fails its checksum" in capsys.readouterr().err
+    restored = checkpointer.restore()
+    assert int(restored["chunk"]) == 1 and "integrity" not in restored
+    np.testing.assert_array_equal(restored["x"], trees[1]["x"])
+    checkpointer.close()
+
+
+def test_the_integrity_key_is_reserved_and_an_old_checkpoint_without_it_still_restores(tmp_path):
+    checkpointer = checkpointing.Checkpointer(tmp_path / "checkpoints")
+    with pytest.raises(ValueError, match="reserved key 'integrity'"):
+        checkpointer.save(1, {"integrity": np.zeros(3)})
+    import orbax.checkpoint as ocp
+
+    checkpointer.manager.save(1, args=ocp.args.StandardSave({"chunk": np.asarray(1)}), force=True)  # pre-checksum
+    checkpointer.manager.wait_until_finished()
+    assert int(checkpointer.restore(1)["chunk"]) == 1
+    checkpointer.close()
+
+
+def tiny(tmp_path: Path, *extra: str) -> list[str]:
+    return ["--preset", "tiny", "--seeds", "1", "--out-dir", str(tmp_path), "--name", "t", *extra]
+
+
+def test_resume_of_a_run_whose_checkpoints_all_fail_stops_instead_of_starting_over(tmp_path, capsys):
+    run_dir = tmp_path / "t"
+    save_two(run_dir / "checkpoints")
+    # the config.json the command writes for these flags (experiments.harness.outputs.open_run_dir)
+    config = experiment.resolve(experiment.preset_config("tiny", seeds=1, out_dir=str(tmp_path), name="t"))
+    reporting.write_json(dataclasses.asdict(config), run_dir / "config.json")
+    for step in (1, 2):
+        flip_a_byte(run_dir / "checkpoints" / str(step))
+    with pytest.raises(SystemExit) as stopped:
+        experiment.main(tiny(tmp_path, "--resume"))
+    error = capsys.readouterr().err
+    assert stopped.value.code == 1 and "no checkpoint in" in error and "--restart" in error
+    assert not (run_dir / "summary.json").exists() and not (run_dir / "curves.csv").exists()  # nothing rewritten
+
+
+def test_checkpoints_without_their_config_json_are_neither_resumed_nor_overwritten(tmp_path, capsys):
+    save_two(tmp_path / "t" / "checkpoints")
+    for extra in (("--resume",), (), ("--resume", "--algo", "tart-no-nce")):
+        with pytest.raises(SystemExit) as stopped:
+            experiment.main(tiny(tmp_path, *extra))
+        error = capsys.readouterr().err
+        assert stopped.value.code == 2 and "holds checkpoints but no config.json" in error, extra
+    assert not (tmp_path / "t" / "config.json").exists()
+
+
+def test_an_analysis_command_never_moves_a_checkpoint_aside(tmp_path, capsys):
+    directory = tmp_path / "checkpoints"
+    save_two(directory)
+    flip_a_byte(directory / "2")
+    before = sorted(str(p.relative_to(tmp_path)) for p in tmp_path.rglob("*"))
+    with pytest.raises(KeyError):  # the stand-in trees hold no "state"; what matters is the disk
+        restore_best_params(directory, {"x": np.zeros(3)})
+    assert "left in place" in capsys.readouterr().err
+    assert sorted(str(p.relative_to(tmp_path)) for p in tmp_path.rglob("*")) == before
+    assert not (tmp_path / "checkpoints.unrestorable").exists()
+
+
+@pytest.mark.jsbsim
+def test_ship_refuses_a_tiny_opponent_that_would_replace_the_shipped_one(tmp_path, capsys):
+    from experiments.opponent import training as opponent
+
+    shipped = opponent.SHIPPED.read_bytes()
+    for argv in (["--preset", "tiny"], ["--max-steps", "24"]):
+        with pytest.raises(SystemExit) as stopped:
+            opponent.main([*argv, "--generations", "1", "--ship", "--out-dir", str(tmp_path)])
+        error = capsys.readouterr().err
+        assert stopped.value.code == 2 and "--ship replaces the shipped opponent" in error and "--force" in error
+    assert opponent.SHIPPED.read_bytes() == shipped and not any(tmp_path.iterdir())  # nothing trained or written
+
+
+@pytest.mark.jsbsim
+@pytest.mark.parametrize("option", [1.7, 3.99, -0.5, "2", True, np.float32(1.0)])
+def test_an_option_that_is_not_an_integer_is_refused_not_truncated(option):
+    from sims.aircombat import duels
+    from sims.aircombat.env import AirCombatEnv
+
+    env = AirCombatEnv("easy")
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="a_d must be an integer option"):
+        env.step((option, duels.NEUTRAL))
+    assert env.step((np.int64(0), duels.NEUTRAL))[-1]["time_s"] > 0  # numpy integers, as the pool sends, are fine
+
+
+def test_the_pool_names_a_nan_option_and_refuses_no_envs():
+    from pool_toy_env import ToyEnv
+
+    from sims.aircombat.pool import EnvPool
+
+    with pytest.raises(ValueError, match="num_envs >= 1"):
+        EnvPool(ToyEnv, 0, num_workers=0)
+    with EnvPool(ToyEnv, 2, num_workers=0) as pool:
+        pool.reset(seed=0)
+        a_c = np.zeros((2, pool.action_dim), np.float32)
+        with pytest.raises(ValueError, match="a_d must hold integer options, got float64 values such as nan"):
+            pool.step(np.array([0.0, np.nan]), a_c)
+        pool.step(np.array([0.0, 1.0]), a_c)  # whole floats are options
