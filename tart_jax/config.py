@@ -142,6 +142,10 @@ class TrainConfig:
         for name in ("value_coef", "entropy_coef_discrete", "entropy_coef_continuous", "lambda_nce", "lambda_vq"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if self.clip_eps >= 1:  # the ratio clip [1 - eps, 1 + eps]: at eps >= 1 nothing is clipped from below
+            raise ValueError(f"clip_eps must be in (0, 1), got {self.clip_eps}")
+        if self.temperature < 1e-4:  # sim / tau overflows float32 long before: logits of 1e30 are inf
+            raise ValueError(f"temperature must be >= 1e-4, got {self.temperature}")
         if not (0 < self.gamma <= 1):
             raise ValueError(f"gamma must satisfy 0 < gamma <= 1, got {self.gamma}")
         if not (0 <= self.gae_lambda <= 1):

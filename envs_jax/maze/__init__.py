@@ -68,6 +68,11 @@ def from_walls(
     if min_start_goal_distance < 1:
         raise ValueError(f"min_start_goal_distance must be >= 1, got {min_start_goal_distance}")
     env_options, param_options = _split_options(dict(options))
+    for name in ("horizon", "option_duration"):  # a zero horizon ends every episode before its first step
+        if name in param_options and param_options[name] < 1:
+            raise ValueError(f"{name} must be >= 1, got {param_options[name]}")
+    if param_options.get("option_budget", 0) < 0:
+        raise ValueError(f"option_budget must be >= 0, got {param_options['option_budget']}")
     height, width = walls.shape[-2:]
     env = MazeEnv(height, width, num_background_agents=num_background_agents, **env_options)
     params = tables.build_params(

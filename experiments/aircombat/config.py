@@ -127,8 +127,18 @@ def resolve(config: AirCombatConfig) -> AirCombatConfig:
     config_layers.check_at_least(0, replays_per_seed=config.replays_per_seed, num_workers=config.num_workers)
     if config.scenario not in SCENARIOS:
         raise ConfigError(f"scenario must be one of {sorted(SCENARIOS)}, got {config.scenario!r}")
-    name = config_layers.check_name(config.name or f"aircombat-{config.scenario}-{config.algo}")
+    # an empty --name is a mistake, not a request for the default name
+    name = config_layers.check_name(
+        config.name if config.name is not None else f"aircombat-{config.scenario}-{config.algo}"
+    )
     train, offpolicy = config_layers.resolve_sections(config, preset)
+    config_layers.check_budget(config.algo, train, offpolicy, total_steps, config.seeds)
+    config_layers.check_seed(config.seed, config.seeds)
+    envs = config.seeds * train.num_envs
+    if config.num_workers is not None and config.num_workers > envs:
+        raise ConfigError(
+            f"num_workers must be <= the {envs} training envs (seeds x train.num_envs), got {config.num_workers}"
+        )
     return dataclasses.replace(config, total_steps=total_steps, name=name, train=train, offpolicy=offpolicy)
 
 

@@ -19,6 +19,7 @@ from typing import Literal
 import numpy as np
 import tyro
 
+from experiments.harness import config_layers
 from sims.aircombat.env import AirCombatEnv, action_from_controls
 from sims.aircombat.opponents import PILOTS, ScriptedPilot
 from sims.aircombat.replay import EpisodeRecorder, plot_tracks, write_acmi
@@ -34,6 +35,8 @@ class DemoConfig:
 
 def run(config: DemoConfig) -> dict:
     """Fly one episode, write the replay files, return the episode's metrics."""
+    config_layers.check_output_dir(config.out_dir)  # before the episode is flown, not after
+    config_layers.check_seed(config.seed)
     env = AirCombatEnv(config.scenario)
     pilot = None if config.ownship == "none" else ScriptedPilot(PILOTS[config.ownship])
     recorder, events = EpisodeRecorder(), []
@@ -67,11 +70,16 @@ def run(config: DemoConfig) -> dict:
     return info["episode"]
 
 
-def main() -> None:
-    config = tyro.cli(DemoConfig)
-    episode = run(config)
-    print(json.dumps(episode, indent=2))
-    print(f"wrote {config.out_dir}/replay.acmi, tracks.png, episode.json")
+def main(argv: list[str] | None = None) -> dict:
+    """The command line; a bad --out-dir or --seed exits 2 naming it."""
+
+    def run_and_report(config: DemoConfig) -> dict:
+        episode = run(config)
+        print(json.dumps(episode, indent=2))
+        print(f"wrote {config.out_dir}/replay.acmi, tracks.png, episode.json")
+        return episode
+
+    return config_layers.run_cli("experiments.aircombat_demo", run_and_report, lambda: tyro.cli(DemoConfig, args=argv))
 
 
 if __name__ == "__main__":

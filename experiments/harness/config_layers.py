@@ -242,11 +242,52 @@ def resolve_sections(config, preset):
     return train, offpolicy
 
 
+MAX_SEEDS = 1024  # each seed is a whole training run held in memory at once; more is a typo, not a plan
+
+
+def check_budget(algo: str, train: TrainConfig, offpolicy: OffPolicyConfig, total_steps: int, num_seeds: int) -> None:
+    """ConfigError for settings that are valid alone but leave the run nothing to learn in its budget: a warm-up of
+    the representation as long as the run (RL never trains), an off-policy learning start at or past the last env
+    step, and a seed count no machine holds."""
+    if num_seeds > MAX_SEEDS:
+        raise ConfigError(f"seeds must be <= {MAX_SEEDS} (each is a training run held in memory), got {num_seeds}")
+    updates = -(-total_steps // (train.num_envs * train.rollout_steps))
+    if algo in OFF_POLICY_ALGORITHMS:
+        if offpolicy.learning_starts >= total_steps:
+            raise ConfigError(
+                f"offpolicy.learning_starts ({offpolicy.learning_starts}) must be below the env steps per seed "
+                f"({total_steps}): the run would never learn"
+            )
+    elif train.use_representation and train.warmup_updates >= updates:
+        raise ConfigError(
+            f"train.warmup_updates ({train.warmup_updates}) must be below the run's {updates} updates: the policy "
+            "would never train (the warm-up fits only the representation)"
+        )
+
+
 def check_at_least(minimum: int, **values: int | None) -> None:
     """ConfigError naming the first of `values` below `minimum` (None passes: "the preset's" or "automatic")."""
     for name, value in values.items():
         if value is not None and value < minimum:
             raise ConfigError(f"{name} must be >= {minimum}, got {value}")
+
+
+def check_output_dir(directory) -> Path:
+    """`directory`, created, or a ConfigError naming it where it is a file or cannot be written: found before a
+    command computes anything (every command's --out-dir)."""
+    try:
+        checkpointing.check_writable(Path(directory))
+    except OSError as error:
+        message = str(error).replace("checkpoints cannot be saved there", "outputs cannot be written there")
+        raise ConfigError(message) from None
+    return Path(directory)
+
+
+def check_seed(seed: int, count: int = 1) -> None:
+    """ConfigError unless seeds seed .. seed + count - 1 fit a PRNG key's 32-bit seed (a larger integer overflowed in
+    JAX after config.json was written)."""
+    if not 0 <= seed <= 2**32 - count:
+        raise ConfigError(f"seed must be in [0, 2**32 - {count}] ({count} seed(s) from it), got {seed}")
 
 
 def check_name(name: str) -> str:

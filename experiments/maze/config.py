@@ -103,13 +103,16 @@ def resolve(config: ExperimentConfig) -> ExperimentConfig:
     config_layers.check_at_least(
         1, seeds=config.seeds, eval_every=config.eval_every, eval_episodes=config.eval_episodes, total_steps=total_steps
     )
-    name = config_layers.check_name(config.name or f"{config.difficulty}-{config.algo}")
+    # an empty --name is a mistake, not a request for the default name
+    name = config_layers.check_name(config.name if config.name is not None else f"{config.difficulty}-{config.algo}")
     # one seed per device where there are enough (see experiments/__init__.py for why)
     default_devices = min(seeds.available_devices(), config.seeds)
     num_devices = default_devices if config.num_devices is None else config.num_devices
     if not 1 <= num_devices <= seeds.available_devices():
         raise ConfigError(f"num_devices must be in [1, {seeds.available_devices()}] (local devices), got {num_devices}")
     train, offpolicy = config_layers.resolve_sections(config, preset)
+    config_layers.check_budget(config.algo, train, offpolicy, total_steps, config.seeds)
+    config_layers.check_seed(config.seed, config.seeds)
     return dataclasses.replace(
         config, total_steps=total_steps, name=name, num_devices=num_devices, train=train, offpolicy=offpolicy
     )

@@ -25,6 +25,7 @@ import tyro
 
 import envs_jax.maze as maze
 from envs_jax.maze import layouts, oracle, render
+from experiments.harness import config_layers
 
 SPLITS = ("train", "val", "test")
 METRICS = (
@@ -155,8 +156,9 @@ def episode_title(name: str, episode: dict) -> str:
 def main(config: DemoConfig) -> dict:
     """Evaluate, print, save metrics and pictures; returns the metrics."""
     began = time.perf_counter()
-    out_dir = Path(config.out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    out_dir = config_layers.check_output_dir(config.out_dir)
+    config_layers.check_at_least(1, num_envs=config.num_envs, num_steps=config.num_steps)
+    config_layers.check_seed(config.seed)
     write_json(dataclasses.asdict(config), out_dir / "config.json")
     envs = {split: maze.make(config.difficulty, split=split) for split in SPLITS}
     env = envs["train"][0]
@@ -224,7 +226,7 @@ def main(config: DemoConfig) -> dict:
 
 def cli(argv: list[str] | None = None) -> dict:
     """The command line (argv: sys.argv[1:] by default)."""
-    return main(tyro.cli(DemoConfig, args=argv))
+    return config_layers.run_cli("experiments.maze_demo", main, lambda: tyro.cli(DemoConfig, args=argv))
 
 
 if __name__ == "__main__":

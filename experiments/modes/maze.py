@@ -272,7 +272,7 @@ def analyze(config: ModesConfig, run_dir: Path) -> dict:
     domain = "aircombat" if "scenario" in saved else "maze"
     config = for_domain(config, domain)
     out_dir = (Path(config.out_dir) / Path(run_dir).name) if config.out_dir else Path(run_dir) / "modes"
-    out_dir.mkdir(parents=True, exist_ok=True)
+    config_layers.check_output_dir(out_dir)
     times = branch_times(config, jax.random.PRNGKey(config.seed))
     if domain == "aircombat":
         per_seed, arrays, pictures = modes_aircombat.branch_run(config, run_dir, saved, out_dir, times)

@@ -36,6 +36,9 @@ def run(config: ReferencesConfig) -> dict:
     if config.episodes is not None and config.episodes < 1:
         raise ConfigError(f"episodes must be >= 1, got {config.episodes}")
     episodes = config.episodes or (64 if config.domain == "aircombat" else 1024)
+    from experiments.harness.config_layers import check_output_dir
+
+    check_output_dir(config.out_dir)
     began = time.perf_counter()
     if config.domain == "aircombat":
         from experiments.references import aircombat as domain
@@ -57,7 +60,6 @@ def run(config: ReferencesConfig) -> dict:
     else:
         table = domain.measure_maze(scenarios, references, episodes)
     print(domain.format_table(table))
-    config.out_dir.mkdir(parents=True, exist_ok=True)
     saved = {"config": dataclasses.asdict(config) | {"episodes": episodes}, "table": table}
     path = write_json(saved, config.out_dir / f"references_{config.domain}.json")
     print(f"wrote {path} in {time.perf_counter() - began:.0f} s")

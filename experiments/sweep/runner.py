@@ -99,7 +99,14 @@ def run(sweep: SweepConfig, run_cell: Callable[[Cell], dict] = run_cell) -> dict
     print(sweep_plan.format_plan(the_plan))
     if sweep.dry_run:
         return {"cells": {cell.id: sweep_plan.cell_state(cell)[0] for cell in the_plan.cells}, "report": None}
-    the_plan.directory.mkdir(parents=True, exist_ok=True)
+    config_layers.check_output_dir(the_plan.directory)
+    if sweep.ray_address is not None:
+        try:
+            import ray  # noqa: F401 (only checked here: the local path never imports it)
+        except ImportError:
+            raise ConfigError(
+                "--ray-address needs Ray, which is not installed: pip install ray (the project's [ray] extra)"
+            ) from None
     todo = []
     for number, cell in enumerate(the_plan.cells, 1):
         state, detail = sweep_plan.cell_state(cell)

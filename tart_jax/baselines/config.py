@@ -95,6 +95,18 @@ class OffPolicyConfig:
         for name in ("tau_critic", "tau_actor", "exploration_fraction"):
             if not 0 < getattr(self, name) <= 1:
                 raise ValueError(f"offpolicy.{name} must be in (0, 1], got {getattr(self, name)}")
+        for name in ("epsilon_start", "epsilon_end"):
+            if not 0 <= getattr(self, name) <= 1:
+                raise ValueError(f"offpolicy.{name} must be a probability in [0, 1], got {getattr(self, name)}")
+        for name in ("noise_start", "noise_end", "policy_noise", "noise_clip"):
+            if getattr(self, name) < 0:
+                raise ValueError(
+                    f"offpolicy.{name} must be >= 0 (a standard deviation or its clip), got {getattr(self, name)}"
+                )
+        if self.replay_batch > self.replay_size:
+            raise ValueError(
+                f"offpolicy.replay_batch ({self.replay_batch}) must be <= replay_size ({self.replay_size})"
+            )
         if not 0 < self.lsc_percentile < 50:
             raise ValueError(f"offpolicy.lsc_percentile must be in (0, 50), got {self.lsc_percentile}")
         return self

@@ -147,3 +147,62 @@ def test_the_pool_names_a_nan_option_and_refuses_no_envs():
         with pytest.raises(ValueError, match="a_d must hold integer options, got float64 values such as nan"):
             pool.step(np.array([0.0, np.nan]), a_c)
         pool.step(np.array([0.0, 1.0]), a_c)  # whole floats are options
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["--algo", "pdqn", "--offpolicy.epsilon-start", "5"], "offpolicy.epsilon_start must be a probability"),
+        (["--algo", "pdqn", "--offpolicy.epsilon-end", "-3"], "offpolicy.epsilon_end must be a probability"),
+        (["--algo", "hyar", "--offpolicy.noise-start", "-1"], "offpolicy.noise_start must be >= 0"),
+        (["--algo", "hyar", "--offpolicy.noise-clip", "-0.5"], "offpolicy.noise_clip must be >= 0"),
+        (["--algo", "pdqn", "--offpolicy.replay-batch", "100000"], "replay_batch (100000) must be <= replay_size"),
+        (["--algo", "pdqn", "--offpolicy.learning-starts", "1000000000"], "the run would never learn"),
+        (["--train.warmup-updates", "100000"], "the policy would never train"),
+        (["--train.temperature", "1e-30"], "temperature must be >= 1e-4"),
+        (["--train.clip-eps", "50"], "clip_eps must be in (0, 1)"),
+        (["--seeds", "1000000"], "seeds must be <= 1024"),
+        (["--name", ""], "name must be a plain directory name, got ''"),
+    ],
+)
+def test_values_outside_their_domain_are_named_before_anything_is_written(argv, message, tmp_path, capsys):
+    """Issue 33, finding 9: each of these was accepted silently (and trained, or wrote to the default name)."""
+    with pytest.raises(SystemExit) as stopped:
+        experiment.main(["--preset", "tiny", "--out-dir", str(tmp_path), *argv])
+    assert stopped.value.code == 2 and message in capsys.readouterr().err
+    assert not any(tmp_path.iterdir())
+
+
+def run_main(main, argv, capsys) -> str:
+    with pytest.raises(SystemExit) as stopped:
+        main(argv)
+    error = capsys.readouterr().err
+    assert stopped.value.code == 2, error
+    return error
+
+
+def test_every_command_names_a_bad_output_directory_or_seed_before_it_computes(tmp_path, capsys):
+    """Issue 33, finding 8: raw tracebacks (after the work, for the air-combat demo) for these."""
+    from experiments.aircombat import demo as aircombat_demo
+    from experiments.aircombat import training as aircombat
+    from experiments.maze import demo as maze_demo
+    from experiments.references.__main__ import main as references_main
+    from experiments.sweep.runner import main as sweep_main
+
+    blocker = tmp_path / "a-file"
+    blocker.write_text("not a directory")
+    out = ["--out-dir", str(blocker)]
+    for main, argv in (
+        (maze_demo.cli, ["--num-envs", "4"]),
+        (aircombat_demo.main, []),
+        (references_main, ["--episodes", "1"]),
+        (sweep_main, ["--suite", "smoke"]),
+    ):
+        error = run_main(main, [*argv, *out], capsys)
+        assert str(blocker) in error and ("is not a directory" in error or "cannot be written" in error), error
+    assert "seed must be in [0, 2**32 - 1]" in run_main(aircombat_demo.main, ["--seed", "-1"], capsys)
+    huge = ["--preset", "tiny", "--out-dir", str(tmp_path / "runs"), "--seed", "1180591620717411303424"]
+    assert "seed must be in" in run_main(experiment.main, huge, capsys)
+    workers = ["--preset", "tiny", "--out-dir", str(tmp_path / "runs"), "--num-workers", "1000"]
+    assert "num_workers must be <=" in run_main(aircombat.main, workers, capsys)
+    assert not (tmp_path / "runs").exists()  # nothing written by the two refused runs

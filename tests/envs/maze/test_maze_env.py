@@ -241,3 +241,13 @@ def test_a_malformed_action_is_refused_at_trace_time(action, message):
         env.step(jax.random.key(1), state, action, params)
     with pytest.raises(ValueError, match=message):  # the same under jit: shapes and dtypes are known when tracing
         jax.jit(env.step)(jax.random.key(1), state, action, params)
+
+
+@pytest.mark.parametrize(
+    "options, message",
+    [({"horizon": 0}, "horizon must be >= 1"), ({"option_budget": -1}, "option_budget must be >= 0")],
+)
+def test_a_map_with_an_impossible_budget_or_horizon_is_refused(options, message):
+    """Issue 33: `from_ascii(horizon=0, option_budget=-1)` was accepted."""
+    with pytest.raises(ValueError, match=message):
+        maze.from_ascii(["S..", "...", "..G"], **options)
