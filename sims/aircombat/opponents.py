@@ -23,7 +23,7 @@ drawn per episode (`PilotMix`, experiments.opponent's fictitious self-play).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -89,20 +89,8 @@ PURSUER = PilotConfig(
 )
 # measured on the validation episodes (issue 30): beaming a missile breaks the ownship's own lock (its missiles then
 # miss) and a two-missile ripple is wasted on countermeasures that cover the envelope, so the expert does neither
-EXPERT = PilotConfig(
-    "expert",
-    cruise_speed_mps=280.0,
-    pursuit_speed_mps=300.0,
-    lead_time_s=0.5,
-    lead_time_max_s=2.0,
-    fire_missiles=True,
-    max_launch_range_m=14_000.0,
-    launch_interval_s=5.0,
-    fire_gun=True,
-    use_countermeasures=True,
-    break_off_range_m=200.0,
-    break_off_s=2.0,
-)
+# the expert is the pursuer's pilot with a shorter lead and one missile every 5 s
+EXPERT = replace(PURSUER, name="expert", lead_time_max_s=2.0, launch_interval_s=5.0)
 PILOTS = {p.name: p for p in (EVADER, REACTIVE, PURSUER, EXPERT)}
 
 
