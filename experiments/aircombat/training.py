@@ -41,7 +41,14 @@ from collections.abc import Callable
 import jax
 import numpy as np
 
-from experiments.aircombat.config import PRESETS, AirCombatConfig, check_run_dir, preset_config, resolve
+from experiments.aircombat.config import (
+    PRESETS,
+    RESUMABLE_FIELDS,
+    AirCombatConfig,
+    check_run_dir,
+    preset_config,
+    resolve,
+)
 from experiments.aircombat.replays import write_replays
 from experiments.aircombat.session import (
     TEST_POOL,
@@ -135,7 +142,8 @@ def run(config: AirCombatConfig, scenario: scenarios.ScenarioConfig | None = Non
     def make_eval_env(pool: int, episodes: int):
         return make_evaluation_env(evaluated, config.seeds * episodes, pool, config.num_workers)
 
-    checkpointer = checkpointing.Checkpointer(run_dir / "checkpoints")
+    identity = config_layers.run_identity(config, RESUMABLE_FIELDS)
+    checkpointer = checkpointing.Checkpointer(run_dir / "checkpoints", identity)
     resuming = checkpointing.resume_step(checkpointer, config.resume, config.restart) is not None
     start_chunk = checkpointer.latest_step() if resuming else 0
     host_env = StagedHostEnv(make_training_env, stage_at(schedule, start_chunk))
@@ -233,7 +241,13 @@ def parse_args(argv: list[str] | None = None) -> AirCombatConfig:
 def main(argv: list[str] | None = None) -> dict:
     """The command line (argv: sys.argv[1:] by default); a bad config exits 2, a non-finite loss or a failed
     simulator pool 1 (the checkpoints written so far are kept: --resume continues)."""
-    errors = (NonFiniteError, WorkerError, PoolTimeoutError, checkpointing.NoRestorableCheckpointError)
+    errors = (
+        NonFiniteError,
+        WorkerError,
+        PoolTimeoutError,
+        checkpointing.NoRestorableCheckpointError,
+        checkpointing.RunMismatchError,
+    )
     return config_layers.run_cli("experiments.aircombat", run, lambda: parse_args(argv), errors)
 
 

@@ -22,6 +22,7 @@ the caller allows it (`move_aside=False` for the analysis commands, which never 
 from __future__ import annotations
 
 import hashlib
+import json
 import os
 import shutil
 import sys
@@ -34,11 +35,15 @@ import numpy as np
 import orbax.checkpoint as ocp
 
 MAX_TO_KEEP = 2  # the latest checkpoint and the one before it
-INTEGRITY = "integrity"
+INTEGRITY, IDENTITY = "integrity", "identity"
 
 
 class CorruptCheckpointError(ValueError):
     """A checkpoint whose arrays differ from what was saved (its checksum fails)."""
+
+
+class RunMismatchError(ValueError):
+    """A checkpoint of another run than the one restoring it (its stored identity differs): never moved aside."""
 
 
 class NoRestorableCheckpointError(RuntimeError):
@@ -101,8 +106,12 @@ def unflatten(template, leaves: dict[str, np.ndarray], what: str = "checkpoint")
 class Checkpointer:
     """Numbered checkpoints (the step is the number of chunks done) in one directory."""
 
-    def __init__(self, directory: Path):
+    def __init__(self, directory: Path, identity: dict | None = None):
+        """`identity` (JSON data: what the run computes, e.g. its config without the resumable fields) is stored
+        with every checkpoint, and a checkpoint whose stored identity differs is refused on restore
+        (RunMismatchError, naming the fields that differ); None stores and checks none (the analysis commands)."""
         self.directory = Path(directory).absolute()
+        self.identity = identity
         options = ocp.CheckpointManagerOptions(max_to_keep=MAX_TO_KEEP, enable_async_checkpointing=False, create=True)
         self.manager = ocp.CheckpointManager(self.directory, options=options)
         self._restored = None  # (step, tree) that latest_restorable_step restored, so restore() does not repeat it
@@ -120,7 +129,7 @@ class Checkpointer:
             try:
                 self._restored = (step, self.restore(step))
                 return step
-            except MemoryError:  # not the checkpoint's fault: never move a readable one aside for it
+            except (MemoryError, RunMismatchError):  # not a broken checkpoint: never move a readable one aside
                 raise
             except Exception as error:  # orbax / tensorstore raise ValueError, JSONDecodeError, OSError, ...
                 first_line = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
@@ -142,8 +151,12 @@ class Checkpointer:
 
     def save(self, step: int, tree: dict) -> None:
         """Save `tree` (nested dicts of numpy arrays) as checkpoint `step`, synchronously, with its checksum."""
-        if INTEGRITY in tree:
-            raise ValueError(f"a checkpoint tree may not have the reserved key {INTEGRITY!r}")
+        for key in (INTEGRITY, IDENTITY):
+            if key in tree:
+                raise ValueError(f"a checkpoint tree may not have the reserved key {key!r}")
+        if self.identity is not None:
+            text = json.dumps(self.identity, sort_keys=True, default=str).encode()
+            tree = {**tree, IDENTITY: {"json": np.frombuffer(text, np.uint8).copy()}}
         tree = {**tree, INTEGRITY: {"sha256": digest(tree)}}
         self._restored = None  # a newer checkpoint from now on: restore() defaults to the latest again
         self.manager.save(step, args=ocp.args.StandardSave(tree), force=True)
@@ -164,6 +177,18 @@ class Checkpointer:
             raise CorruptCheckpointError(
                 f"checkpoint {step} in {self.directory} fails its checksum: its data changed on disk after it was saved"
             )
+        stored = restored.pop(IDENTITY, None)
+        if stored is not None and self.identity is not None:
+            saved = json.loads(np.asarray(stored["json"], np.uint8).tobytes().decode())
+            wanted = json.loads(json.dumps(self.identity, sort_keys=True, default=str))
+            differing = sorted(key for key in set(saved) | set(wanted) if saved.get(key) != wanted.get(key))
+            if differing:
+                shown = "; ".join(f"{key}: saved {saved.get(key)!r}, now {wanted.get(key)!r}" for key in differing[:5])
+                raise RunMismatchError(
+                    f"checkpoint {step} in {self.directory} belongs to another run ({shown}"
+                    + (f"; {len(differing) - 5} more" if len(differing) > 5 else "")
+                    + "): resume it with its own config, or start a new run with --name"
+                )
         return restored
 
     def close(self) -> None:

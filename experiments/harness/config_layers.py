@@ -296,6 +296,13 @@ def check_name(name: str) -> str:
     return name
 
 
+def run_identity(config, resumable_fields: tuple[str, ...]) -> dict:
+    """What a run computes, stored with its checkpoints (checkpointing.Checkpointer): its experiment and every
+    config field but those a --resume may change."""
+    fields = {key: value for key, value in flat_config(config).items() if key not in resumable_fields}
+    return {"experiment": type(config).__name__, **fields}
+
+
 def flat_config(config) -> dict:
     """{"seeds": 5, ..., "train.num_envs": 64, ...} as JSON would store it."""
     values = json.loads(json.dumps(dataclasses.asdict(config), default=str))

@@ -41,6 +41,7 @@ from experiments.harness import checkpointing, chunk_loop, config_layers, output
 from experiments.harness.progress import NonFiniteError, Progress
 from experiments.maze.config import (
     PRESETS,
+    RESUMABLE_FIELDS,
     ExperimentConfig,
     check_run_dir,
     preset_config,
@@ -142,7 +143,8 @@ def run(config: ExperimentConfig, make_train: Callable = ppo.make_train) -> dict
 
     trainer = build_trainer(config, make_train)
     mesh = trainer.mesh
-    checkpointer = checkpointing.Checkpointer(run_dir / "checkpoints")
+    identity = config_layers.run_identity(config, RESUMABLE_FIELDS)
+    checkpointer = checkpointing.Checkpointer(run_dir / "checkpoints", identity)
     test_keys = seeds.seed_keys(config, 2)
     if checkpointing.resume_step(checkpointer, config.resume, config.restart) is not None:
         progress, host_state = Progress.restore(checkpointer, trainer.template)
@@ -251,7 +253,7 @@ def parse_args(argv: list[str] | None = None) -> ExperimentConfig:
 
 def main(argv: list[str] | None = None) -> dict:
     """The command line (argv: sys.argv[1:] by default); a bad config exits 2, a non-finite loss 1."""
-    errors = (NonFiniteError, checkpointing.NoRestorableCheckpointError)
+    errors = (NonFiniteError, checkpointing.NoRestorableCheckpointError, checkpointing.RunMismatchError)
     return config_layers.run_cli("experiments.maze", run, lambda: parse_args(argv), errors)
 
 

@@ -206,3 +206,21 @@ def test_every_command_names_a_bad_output_directory_or_seed_before_it_computes(t
     workers = ["--preset", "tiny", "--out-dir", str(tmp_path / "runs"), "--num-workers", "1000"]
     assert "num_workers must be <=" in run_main(aircombat.main, workers, capsys)
     assert not (tmp_path / "runs").exists()  # nothing written by the two refused runs
+
+
+def test_a_checkpoint_of_another_run_is_refused_and_left_in_place(tmp_path):
+    """The run's identity is stored with its checkpoints: config.json rewritten as another algorithm (finding 4's
+    consequence) no longer lets one run continue another's checkpoints."""
+    directory = tmp_path / "checkpoints"
+    tart = {"experiment": "ExperimentConfig", "algo": "tart", "train.gamma": 0.99}
+    writer = checkpointing.Checkpointer(directory, tart)
+    writer.save(1, {"chunk": np.asarray(1)})
+    writer.close()
+    reader = checkpointing.Checkpointer(directory, {**tart, "algo": "hppo"})
+    with pytest.raises(
+        checkpointing.RunMismatchError, match="belongs to another run \\(algo: saved 'tart', now 'hppo'"
+    ):
+        reader.latest_restorable_step()
+    assert (directory / "1").is_dir() and not (tmp_path / "checkpoints.unrestorable").exists()
+    assert int(checkpointing.Checkpointer(directory, tart).restore(1)["chunk"]) == 1  # its own run restores it
+    assert int(checkpointing.Checkpointer(directory).restore(1)["chunk"]) == 1  # so does a reader that checks nothing
