@@ -109,3 +109,20 @@ def occupancy(positions: jax.Array, height: int, width: int) -> jax.Array:
     rows = jnp.where(inside_map(positions, height, width), positions[:, 0], height)
     grid = jnp.zeros((height, width), dtype=bool)
     return grid.at[rows, positions[:, 1]].set(True, mode="drop")
+
+
+def check_action(action) -> tuple[jax.Array, jax.Array]:
+    """(a_d, a_c) as arrays, checked where a jitted step can check: at trace time, on shapes and dtypes. a_d must be
+    one integer (a float such as 1.7 was truncated to an option), a_c a float (2,) heading. Values (a_d in range, a
+    finite heading) cannot raise inside jit: an out-of-range a_d is clipped and a masked one is a NoOp; to catch a
+    NaN heading, step under `jax.experimental.checkify` (docs/maze.md)."""
+    try:
+        option, heading = action
+    except (TypeError, ValueError):
+        raise ValueError(f"a maze action must be a pair (a_d, a_c), got {action!r}") from None
+    option, heading = jnp.asarray(option), jnp.asarray(heading)
+    if option.shape != () or not jnp.issubdtype(option.dtype, jnp.integer):
+        raise ValueError(f"the maze's a_d must be one integer option, got {option.dtype}{list(option.shape)}")
+    if heading.shape != (2,) or not jnp.issubdtype(heading.dtype, jnp.floating):
+        raise ValueError(f"the maze's a_c must be a float (2,) heading, got {heading.dtype}{list(heading.shape)}")
+    return option, heading

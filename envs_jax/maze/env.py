@@ -34,23 +34,6 @@ VECTOR_FEATURES = (
 )
 
 
-def check_action(action) -> tuple[jax.Array, jax.Array]:
-    """(a_d, a_c) as arrays, checked where a jitted step can check: at trace time, on shapes and dtypes. a_d must be
-    one integer (a float such as 1.7 was truncated to an option), a_c a float (2,) heading. Values (a_d in range, a
-    finite heading) cannot raise inside jit: an out-of-range a_d is clipped and a masked one is a NoOp; to catch a
-    NaN heading, step under `jax.experimental.checkify` (docs/maze.md)."""
-    try:
-        option, heading = action
-    except (TypeError, ValueError):
-        raise ValueError(f"a maze action must be a pair (a_d, a_c), got {action!r}") from None
-    option, heading = jnp.asarray(option), jnp.asarray(heading)
-    if option.shape != () or not jnp.issubdtype(option.dtype, jnp.integer):
-        raise ValueError(f"the maze's a_d must be one integer option, got {option.dtype}{list(option.shape)}")
-    if heading.shape != (2,) or not jnp.issubdtype(heading.dtype, jnp.floating):
-        raise ValueError(f"the maze's a_c must be a float (2,) heading, got {heading.dtype}{list(heading.shape)}")
-    return option, heading
-
-
 class MazeEnv(Environment):
     """Static shape of a maze family; episodes are described by `EnvParams` and `EnvState`.
 
@@ -241,7 +224,7 @@ class MazeEnv(Environment):
     def transition(self, key: jax.Array, state: EnvState, action, background_targets: jax.Array, params: EnvParams):
         """The step given the background agents' requested cells (int32[N, 2]); `step_env` is
         `background_targets` + this. Exposed so tests can script background moves (POGEMA parity)."""
-        option, heading = check_action(action)
+        option, heading = dynamics.check_action(action)
         option = jnp.clip(option.astype(jnp.int32), 0, NUM_OPTIONS - 1)
         move = dynamics.DIRECTIONS[dynamics.heading_to_direction(jnp.asarray(heading, jnp.float32))]
         valid = self.action_mask(state, params)[option]

@@ -253,6 +253,10 @@ def check_budget(algo: str, train: TrainConfig, offpolicy: OffPolicyConfig, tota
         raise ConfigError(f"seeds must be <= {MAX_SEEDS} (each is a training run held in memory), got {num_seeds}")
     updates = -(-total_steps // (train.num_envs * train.rollout_steps))
     if algo in OFF_POLICY_ALGORITHMS:
+        if offpolicy.replay_batch > offpolicy.replay_size:  # the library samples with replacement; a run is a typo
+            raise ConfigError(
+                f"offpolicy.replay_batch ({offpolicy.replay_batch}) must be <= replay_size ({offpolicy.replay_size})"
+            )
         if offpolicy.learning_starts >= total_steps:
             raise ConfigError(
                 f"offpolicy.learning_starts ({offpolicy.learning_starts}) must be below the env steps per seed "

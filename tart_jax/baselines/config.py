@@ -103,10 +103,6 @@ class OffPolicyConfig:
                 raise ValueError(
                     f"offpolicy.{name} must be >= 0 (a standard deviation or its clip), got {getattr(self, name)}"
                 )
-        if self.replay_batch > self.replay_size:
-            raise ValueError(
-                f"offpolicy.replay_batch ({self.replay_batch}) must be <= replay_size ({self.replay_size})"
-            )
         if not 0 < self.lsc_percentile < 50:
             raise ValueError(f"offpolicy.lsc_percentile must be in (0, 50), got {self.lsc_percentile}")
         return self
