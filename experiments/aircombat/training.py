@@ -41,14 +41,8 @@ from collections.abc import Callable
 import jax
 import numpy as np
 
-from experiments.aircombat.config import (
-    PRESETS,
-    RESUMABLE_FIELDS,
-    AirCombatConfig,
-    check_run_dir,
-    preset_config,
-    resolve,
-)
+from experiments.aircombat import config as aircombat_config
+from experiments.aircombat.config import PRESETS, AirCombatConfig, check_run_dir, preset_config, resolve
 from experiments.aircombat.replays import write_replays
 from experiments.aircombat.session import (
     TEST_POOL,
@@ -142,7 +136,7 @@ def run(config: AirCombatConfig, scenario: scenarios.ScenarioConfig | None = Non
     def make_eval_env(pool: int, episodes: int):
         return make_evaluation_env(evaluated, config.seeds * episodes, pool, config.num_workers)
 
-    identity = config_layers.run_identity(config, RESUMABLE_FIELDS)
+    identity = config_layers.run_identity(config, aircombat_config.RESUMABLE_FIELDS)
     checkpointer = checkpointing.Checkpointer(run_dir / "checkpoints", identity)
     resuming = checkpointing.resume_step(checkpointer, config.resume, config.restart) is not None
     start_chunk = checkpointer.latest_step() if resuming else 0
