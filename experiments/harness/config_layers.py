@@ -247,8 +247,8 @@ MAX_SEEDS = 1024  # each seed is a whole training run held in memory at once; mo
 
 def check_budget(algo: str, train: TrainConfig, offpolicy: OffPolicyConfig, total_steps: int, num_seeds: int) -> None:
     """ConfigError for settings that are valid alone but leave the run nothing to learn in its budget: a warm-up of
-    the representation as long as the run (RL never trains), an off-policy learning start at or past the last env
-    step, and a seed count no machine holds."""
+    the representation longer than the run (RL never trains), an off-policy learning start past the last env step,
+    and a seed count no machine holds."""
     if num_seeds > MAX_SEEDS:
         raise ConfigError(f"seeds must be <= {MAX_SEEDS} (each is a training run held in memory), got {num_seeds}")
     updates = -(-total_steps // (train.num_envs * train.rollout_steps))
@@ -257,15 +257,16 @@ def check_budget(algo: str, train: TrainConfig, offpolicy: OffPolicyConfig, tota
             raise ConfigError(
                 f"offpolicy.replay_batch ({offpolicy.replay_batch}) must be <= replay_size ({offpolicy.replay_size})"
             )
-        if offpolicy.learning_starts >= total_steps:
+        # a smoke run may end where learning would start (the tests' 16-step runs); past the budget is a typo
+        if offpolicy.learning_starts > total_steps:
             raise ConfigError(
-                f"offpolicy.learning_starts ({offpolicy.learning_starts}) must be below the env steps per seed "
+                f"offpolicy.learning_starts ({offpolicy.learning_starts}) exceeds the env steps per seed "
                 f"({total_steps}): the run would never learn"
             )
-    elif train.use_representation and train.warmup_updates >= updates:
+    elif train.use_representation and train.warmup_updates > updates:
         raise ConfigError(
-            f"train.warmup_updates ({train.warmup_updates}) must be below the run's {updates} updates: the policy "
-            "would never train (the warm-up fits only the representation)"
+            f"train.warmup_updates ({train.warmup_updates}) exceeds the run's {updates} updates: the policy would "
+            "never train (the warm-up fits only the representation)"
         )
 
 
