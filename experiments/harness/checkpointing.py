@@ -111,7 +111,8 @@ class Checkpointer:
         with every checkpoint, and a checkpoint whose stored identity differs is refused on restore
         (RunMismatchError, naming the fields that differ); None stores and checks none (the analysis commands)."""
         self.directory = Path(directory).absolute()
-        self.identity = identity
+        # the identity as the checkpoint stores it (sorted JSON), and as it reads back for the comparison
+        self._identity_json = None if identity is None else json.dumps(identity, sort_keys=True, default=str)
         options = ocp.CheckpointManagerOptions(max_to_keep=MAX_TO_KEEP, enable_async_checkpointing=False, create=True)
         self.manager = ocp.CheckpointManager(self.directory, options=options)
         self._restored = None  # (step, tree) that latest_restorable_step restored, so restore() does not repeat it
@@ -154,8 +155,8 @@ class Checkpointer:
         for key in (INTEGRITY, IDENTITY):
             if key in tree:
                 raise ValueError(f"a checkpoint tree may not have the reserved key {key!r}")
-        if self.identity is not None:
-            text = json.dumps(self.identity, sort_keys=True, default=str).encode()
+        if self._identity_json is not None:
+            text = self._identity_json.encode()
             tree = {**tree, IDENTITY: {"json": np.frombuffer(text, np.uint8).copy()}}
         tree = {**tree, INTEGRITY: {"sha256": digest(tree)}}
         self._restored = None  # a newer checkpoint from now on: restore() defaults to the latest again
@@ -178,9 +179,9 @@ class Checkpointer:
                 f"checkpoint {step} in {self.directory} fails its checksum: its data changed on disk after it was saved"
             )
         stored = restored.pop(IDENTITY, None)
-        if stored is not None and self.identity is not None:
+        if stored is not None and self._identity_json is not None:
             saved = json.loads(np.asarray(stored["json"], np.uint8).tobytes().decode())
-            wanted = json.loads(json.dumps(self.identity, sort_keys=True, default=str))
+            wanted = json.loads(self._identity_json)
             differing = sorted(key for key in set(saved) | set(wanted) if saved.get(key) != wanted.get(key))
             if differing:
                 shown = "; ".join(f"{key}: saved {saved.get(key)!r}, now {wanted.get(key)!r}" for key in differing[:5])

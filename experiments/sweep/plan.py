@@ -157,7 +157,8 @@ def _set_table(value, what: str) -> dict:
 
 def expand(grid: dict, where: str, flags: dict, only: dict[str, tuple[str, ...]]) -> list[tuple[str, str, str, dict]]:
     """(domain, scenario, algo, given fields) of every cell of `grid`, filtered by `only` (domain / scenario /
-    algo -> allowed names, empty: all), with the layers of the module docstring; ConfigError naming the key."""
+    algo -> allowed names, empty: all), with the layers of the module docstring; ConfigError naming the key, or a
+    name of `only` that matches no cell of the grid (a typo would silently drop cells)."""
     unknown = sorted(set(grid) - GRID_KEYS)
     if unknown:
         raise ConfigError(f"{where}: unknown key(s) {unknown}; a grid has {sorted(GRID_KEYS)}")
@@ -166,6 +167,7 @@ def expand(grid: dict, where: str, flags: dict, only: dict[str, tuple[str, ...]]
     shared = {key: grid[key] for key in ("preset", "seeds", "total_steps") if key in grid}
     shared = merge(shared, _set_table(grid.get("set"), f"{where}: set"))
     cells, seen = [], set()
+    in_grid = {key: set() for key in only}  # every name of the grid, filtered or not: a filter's typo is named
     for number, spec in enumerate(grid["cells"]):
         here = f"{where}: cells[{number}]"
         if not isinstance(spec, dict):
@@ -179,6 +181,8 @@ def expand(grid: dict, where: str, flags: dict, only: dict[str, tuple[str, ...]]
         ):
             if domain not in DOMAINS:
                 raise ConfigError(f"{here}.domain must be one of {sorted(DOMAINS)}, got {domain!r}")
+            for key, name in zip(only, (domain, scenario, algo), strict=True):
+                in_grid[key].add(name)
             names = zip((domain, scenario, algo), only.values(), strict=True)
             if any(allowed and name not in allowed for name, allowed in names):
                 continue
@@ -188,6 +192,10 @@ def expand(grid: dict, where: str, flags: dict, only: dict[str, tuple[str, ...]]
             given = merge(merge(shared, _set_table(spec.get("set"), f"{here}.set")), flags)
             given |= {DOMAINS[domain].scenario_field: scenario, "algo": algo}
             cells.append((domain, scenario, algo, given))
+    for key, allowed in only.items():
+        unknown = [name for name in allowed if name not in in_grid[key]]
+        if unknown:
+            raise ConfigError(f"--{key}s: {unknown} match no cell of the grid (it has {sorted(in_grid[key])})")
     return cells
 
 

@@ -95,7 +95,6 @@ def run(sweep: SweepConfig, run_cell: Callable[[Cell], dict] = run_cell) -> dict
     """Plan, run every cell not finished (a failure recorded, the others go on), write sweep.json and the report;
     returns {"cells": {id: state}, "report": report.json's content}. `run_cell` runs one cell on the local path."""
     the_plan = plan(sweep)
-    check_filters(sweep, the_plan)
     print(sweep_plan.format_plan(the_plan))
     if sweep.dry_run:
         return {"cells": {cell.id: sweep_plan.cell_state(cell)[0] for cell in the_plan.cells}, "report": None}
@@ -152,19 +151,6 @@ def run(sweep: SweepConfig, run_cell: Callable[[Cell], dict] = run_cell) -> dict
     return {"cells": states, "report": report}
 
 
-def check_filters(sweep: SweepConfig, the_plan: Plan) -> None:
-    """A name in --domains / --scenarios / --algos that matches no cell of the grid is a typo: named, not dropped."""
-    grid = sweep_plan.load_grid(Path(sweep.grid)) if sweep.grid is not None else sweep_plan.SUITES[sweep.suite]
-    everything = sweep_plan.expand(grid, "grid", {}, {"domain": (), "scenario": (), "algo": ()})
-    for index, (flag, names) in enumerate(
-        (("domains", sweep.domains), ("scenarios", sweep.scenarios), ("algos", sweep.algos))
-    ):
-        known = {cell[index] for cell in everything}
-        unknown = [name for name in names if name not in known]
-        if unknown:
-            raise ConfigError(f"--{flag}: {unknown} match no cell of the grid (it has {sorted(known)})")
-
-
 def wants_references(sweep: SweepConfig) -> bool:
     if sweep.references != "auto":
         return sweep.references == "on"
@@ -172,22 +158,16 @@ def wants_references(sweep: SweepConfig) -> bool:
 
 
 def write_references(the_plan: Plan) -> None:
-    """`references_<domain>.json` in the sweep directory for every domain of the plan that has none yet."""
+    """`references_<domain>.json` in the sweep directory for every domain of the plan that has none yet: the
+    references command on the sweep's scenarios, at its default episode counts."""
+    from experiments.references import command as references
+
     for domain in dict.fromkeys(cell.domain for cell in the_plan.cells):
-        path = the_plan.directory / f"references_{domain}.json"
-        if path.exists():
+        if (the_plan.directory / f"references_{domain}.json").exists():
             continue
         scenarios = tuple(dict.fromkeys(cell.scenario for cell in the_plan.cells if cell.domain == domain))
         print(f"references that learn nothing, {domain}: {', '.join(scenarios)}")
-        if domain == "aircombat":
-            from experiments.references import aircombat as references
-
-            table = references.measure_aircombat(scenarios, episodes=64)
-        else:
-            from experiments.references import maze as references
-
-            table = references.measure_maze(scenarios, episodes=1024)
-        reporting.write_json({"config": {"domain": domain, "scenarios": scenarios}, "table": table}, path)
+        references.run(references.ReferencesConfig(domain=domain, scenarios=scenarios, out_dir=the_plan.directory))
 
 
 def attempt(cell: Cell, run_cell: Callable[[Cell], dict]) -> Exception | None:

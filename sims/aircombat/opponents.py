@@ -87,9 +87,9 @@ PURSUER = PilotConfig(
     break_off_range_m=200.0,
     break_off_s=2.0,
 )
-# measured on the validation episodes (issue 30): beaming a missile breaks the ownship's own lock (its missiles then
-# miss) and a two-missile ripple is wasted on countermeasures that cover the envelope, so the expert does neither
-# the expert is the pursuer's pilot with a shorter lead and one missile every 5 s
+# the pursuer's pilot with a shorter lead and one missile every 5 s. Measured on the validation episodes (issue 30):
+# beaming a missile breaks the ownship's own lock (its missiles then miss) and a two-missile ripple is wasted on
+# countermeasures that cover the envelope, so the expert does neither
 EXPERT = replace(PURSUER, name="expert", lead_time_max_s=2.0, launch_interval_s=5.0)
 PILOTS = {p.name: p for p in (EVADER, REACTIVE, PURSUER, EXPERT)}
 

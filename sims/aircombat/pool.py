@@ -205,10 +205,9 @@ class EnvPool:
         if (a_d.shape, a_c.shape) != want:
             raise ValueError(f"need a_d and a_c of shapes {want}, got {a_d.shape} and {a_c.shape}")
         if a_d.dtype.kind not in "iu":  # a float a_d (a NaN read as -2**63, 1.7 as 1) is a caller's bug: named
-            whole = a_d.dtype.kind == "f" and bool(np.all(np.isfinite(a_d))) and bool(np.all(a_d == np.round(a_d)))
-            if not whole:
-                bad = a_d[~(np.isfinite(a_d) & (a_d == np.round(a_d)))] if a_d.dtype.kind == "f" else a_d
-                example = bad.flat[0].item()
+            whole = np.isfinite(a_d) & (a_d == np.round(a_d)) if a_d.dtype.kind == "f" else np.zeros(a_d.shape, bool)
+            if not whole.all():
+                example = a_d[~whole].flat[0].item()
                 raise ValueError(f"a_d must hold integer options, got {a_d.dtype} values such as {example!r}")
             a_d = a_d.astype(np.int64)
         arrays = self._arrays

@@ -117,25 +117,20 @@ def gun_in_envelope(rel: Relative, config: WeaponsConfig) -> bool:
     return config.gun_min_range_m <= rel.range_m <= config.gun_max_range_m and rel.ata_nose <= config.gun_max_angle_rad
 
 
-def threatening_missile(missiles: list[Missile], defender: str, position_m: np.ndarray, radius_m: float):
-    """The nearest active missile aimed at `defender` within `radius_m`, or None."""
-    best, best_range = None, radius_m
-    for missile in missiles:
-        if missile.active and missile.launcher != defender:
-            distance = missile.range_to(position_m)
-            if distance <= best_range:
-                best, best_range = missile, distance
-    return best
-
-
 def missiles_in_envelope(missiles: list[Missile], defender: str, position_m: np.ndarray, radius_m: float) -> list:
-    """Every active missile aimed at `defender` within `radius_m`, nearest first."""
+    """Every active missile aimed at `defender` within `radius_m`, nearest first (ties: the older missile)."""
     inside = [
         (missile.range_to(position_m), missile.id, missile)
         for missile in missiles
         if missile.active and missile.launcher != defender
     ]
     return [missile for distance, _, missile in sorted(inside) if distance <= radius_m]
+
+
+def threatening_missile(missiles: list[Missile], defender: str, position_m: np.ndarray, radius_m: float):
+    """The nearest active missile aimed at `defender` within `radius_m`, or None."""
+    inside = missiles_in_envelope(missiles, defender, position_m, radius_m)
+    return inside[0] if inside else None
 
 
 def action_mask(arsenal: Arsenal, rel: Relative, threat: Missile | None, time_s: float) -> np.ndarray:

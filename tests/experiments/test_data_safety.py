@@ -186,7 +186,7 @@ def test_every_command_names_a_bad_output_directory_or_seed_before_it_computes(t
     from experiments.aircombat import demo as aircombat_demo
     from experiments.aircombat import training as aircombat
     from experiments.maze import demo as maze_demo
-    from experiments.references.__main__ import main as references_main
+    from experiments.references.command import main as references_main
     from experiments.sweep.runner import main as sweep_main
 
     blocker = tmp_path / "a-file"

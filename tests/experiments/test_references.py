@@ -7,7 +7,7 @@ import json
 
 import pytest
 
-from experiments.references.__main__ import main
+from experiments.references.command import main
 
 pytestmark = pytest.mark.timeout(300)
 
