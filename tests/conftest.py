@@ -1,7 +1,8 @@
 """Test-wide settings, set before any test module imports JAX:
 
 - the XLA:CPU flags the entry points use (a user's XLA_FLAGS wins), host devices included: the learning tests
-  spread their seeds over them (helpers/train_helpers.py);
+  spread their seeds over them (helpers/train_helpers.py); plus one that shortens compiling and changes no number
+  (helpers/xla_settings.py);
 - one persistent XLA compilation cache for the whole session, subprocesses included (they inherit the
   environment): the tests build the same tiny programs again and again (each test makes its own trainer, so
   JAX's in-memory cache, keyed by function identity, never hits), and from the second build on XLA's compile is
@@ -28,9 +29,9 @@ from pathlib import Path
 import pytest
 
 if "XLA_FLAGS" not in os.environ:
-    from experiments import default_xla_flags
+    from xla_settings import session_xla_flags
 
-    os.environ["XLA_FLAGS"] = default_xla_flags()
+    os.environ["XLA_FLAGS"] = session_xla_flags()
 
 _KEPT_CACHE = os.environ.get("TART_TEST_COMPILATION_CACHE")
 _SESSION_CACHE = None if _KEPT_CACHE else tempfile.mkdtemp(prefix="tart-jax-test-xla-cache-")
@@ -41,6 +42,7 @@ if _KEPT_CACHE != "off":  # "off": no persistent cache at all (to measure what i
 
 import background_tests  # noqa: E402
 import jax  # noqa: E402 (after the environment above: JAX reads it at import)
+
 import runs  # noqa: E402
 from runs import (  # noqa: E402, F401 (the session's fixtures)
     aircombat_algo_runs,

@@ -11,14 +11,13 @@ import pytest
 
 pytest.importorskip("jsbsim")
 
-from runs import AIRCOMBAT_ALGOS, RUN_OUTPUTS  # noqa: E402
-from runs import AIRCOMBAT_TINY as TINY  # noqa: E402
-
 from experiments import aircombat as experiment  # noqa: E402
 from experiments.aircombat import training  # noqa: E402 (where run looks up what the tests patch)
 from experiments.aircombat.config import preset_config  # noqa: E402
 from experiments.harness import seeds  # noqa: E402
 from experiments.harness.config_layers import ConfigError  # noqa: E402
+from runs import AIRCOMBAT_ALGOS, RUN_OUTPUTS  # noqa: E402
+from runs import AIRCOMBAT_TINY as TINY  # noqa: E402
 from sims.aircombat import scenarios  # noqa: E402
 from sims.aircombat.env import END_CAUSES  # noqa: E402
 from sims.aircombat.host_env import make_evaluation_env, make_host_env  # noqa: E402
@@ -219,6 +218,7 @@ def test_an_existing_run_needs_resume_and_a_nan_loss_stops_keeping_the_checkpoin
 
 LEARNING_SEEDS = 2
 LEARNING_EPISODES = 64
+VALIDATION_EPISODES = 32  # picks the best of the two checkpoints; the test episodes measure it
 
 
 @pytest.mark.e2e
@@ -236,7 +236,9 @@ def test_tart_learns_to_win_faster_than_the_untrained_policy_on_a_short_easy_clo
     +0.141; with a third seed, the earlier setting, untrained 0.719 0.875 0.922, trained 0.938 0.953 0.875, mean
     +0.083). Under issue 30's rules (arming, turn drag; the rest does not apply to an unarmed evader), 2-core AMD
     EPYC, 2026-12-21: untrained 0.609 0.797, trained 0.859 0.812 (mean +0.133). easy-close is nearly solved by
-    chance, so the margin asked is small (0.03); the calibrated Easy needs a longer run than CI has (issue 30)."""
+    chance, so the margin asked is small (0.03); the calibrated Easy needs a longer run than CI has (issue 30).
+    Validation on 32 episodes per seed instead of 64 (it only picks the better of the two checkpoints; the test's 64
+    measure it; issue 28), 2026-12-21: untrained 0.609 0.797, trained 0.906 0.828 (mean +0.164), 181 s alone."""
     config = preset_config(
         "tiny",
         scenario="easy-close",
@@ -245,7 +247,7 @@ def test_tart_learns_to_win_faster_than_the_untrained_policy_on_a_short_easy_clo
         max_steps=150,
         total_steps=24 * 1024,
         eval_every=12,
-        eval_episodes=LEARNING_EPISODES,
+        eval_episodes=VALIDATION_EPISODES,
         test_episodes=LEARNING_EPISODES,
         replays_per_seed=0,
         out_dir=str(tmp_path),

@@ -30,8 +30,7 @@ from pathlib import Path
 
 import pytest
 from paths import REPOSITORY
-
-import experiments
+from xla_settings import session_xla_flags
 
 MAZE_TINY = ["--preset", "tiny", "--seeds", "2"]  # 2 chunks of 2 updates of 8 envs x 8 steps, val every chunk
 AIRCOMBAT_TINY = ["--preset", "tiny", "--seeds", "2"]  # 3 chunks of 1 update of 2 envs x 8 steps, val every chunk
@@ -63,7 +62,7 @@ class ExperimentRun:
         if STOPPING.is_set():
             raise RuntimeError("the test session is ending: no new run starts")
         environment = os.environ | {
-            "XLA_FLAGS": experiments.default_xla_flags({"TART_CPU_DEVICES": str(devices)}),
+            "XLA_FLAGS": session_xla_flags(devices),
             "JAX_PLATFORMS": "cpu",
         }
         command = [sys.executable, "-m", module, *args, "--out-dir", str(run_dir.parent)]
