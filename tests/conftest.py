@@ -1,8 +1,7 @@
 """Test-wide settings, set before any test module imports JAX:
 
 - the XLA:CPU flags the entry points use (a user's XLA_FLAGS wins), host devices included: the learning tests
-  spread their seeds over them (helpers/train_helpers.py); plus one that shortens compiling and changes no number
-  (helpers/xla_settings.py);
+  spread their seeds over them (helpers/train_helpers.py);
 - one persistent XLA compilation cache for the whole session, subprocesses included (they inherit the
   environment): the tests build the same tiny programs again and again (each test makes its own trainer, so
   JAX's in-memory cache, keyed by function identity, never hits), and from the second build on XLA's compile is
@@ -29,9 +28,9 @@ from pathlib import Path
 import pytest
 
 if "XLA_FLAGS" not in os.environ:
-    from xla_settings import session_xla_flags
+    from experiments import default_xla_flags
 
-    os.environ["XLA_FLAGS"] = session_xla_flags()
+    os.environ["XLA_FLAGS"] = default_xla_flags()
 
 _KEPT_CACHE = os.environ.get("TART_TEST_COMPILATION_CACHE")
 _SESSION_CACHE = None if _KEPT_CACHE else tempfile.mkdtemp(prefix="tart-jax-test-xla-cache-")

@@ -30,7 +30,8 @@ from pathlib import Path
 
 import pytest
 from paths import REPOSITORY
-from xla_settings import session_xla_flags
+
+import experiments
 
 MAZE_TINY = ["--preset", "tiny", "--seeds", "2"]  # 2 chunks of 2 updates of 8 envs x 8 steps, val every chunk
 AIRCOMBAT_TINY = ["--preset", "tiny", "--seeds", "2"]  # 3 chunks of 1 update of 2 envs x 8 steps, val every chunk
@@ -62,7 +63,7 @@ class ExperimentRun:
         if STOPPING.is_set():
             raise RuntimeError("the test session is ending: no new run starts")
         environment = os.environ | {
-            "XLA_FLAGS": session_xla_flags(devices),
+            "XLA_FLAGS": experiments.default_xla_flags({"TART_CPU_DEVICES": str(devices)}),
             "JAX_PLATFORMS": "cpu",
         }
         command = [sys.executable, "-m", module, *args, "--out-dir", str(run_dir.parent)]
