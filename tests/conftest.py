@@ -41,7 +41,6 @@ if _KEPT_CACHE != "off":  # "off": no persistent cache at all (to measure what i
 
 import background_tests  # noqa: E402
 import jax  # noqa: E402 (after the environment above: JAX reads it at import)
-
 import runs  # noqa: E402
 from runs import (  # noqa: E402, F401 (the session's fixtures)
     aircombat_algo_runs,

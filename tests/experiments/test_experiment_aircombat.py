@@ -11,13 +11,14 @@ import pytest
 
 pytest.importorskip("jsbsim")
 
+from runs import AIRCOMBAT_ALGOS, RUN_OUTPUTS  # noqa: E402
+from runs import AIRCOMBAT_TINY as TINY  # noqa: E402
+
 from experiments import aircombat as experiment  # noqa: E402
 from experiments.aircombat import training  # noqa: E402 (where run looks up what the tests patch)
 from experiments.aircombat.config import preset_config  # noqa: E402
 from experiments.harness import seeds  # noqa: E402
 from experiments.harness.config_layers import ConfigError  # noqa: E402
-from runs import AIRCOMBAT_ALGOS, RUN_OUTPUTS  # noqa: E402
-from runs import AIRCOMBAT_TINY as TINY  # noqa: E402
 from sims.aircombat import scenarios  # noqa: E402
 from sims.aircombat.env import END_CAUSES  # noqa: E402
 from sims.aircombat.host_env import make_evaluation_env, make_host_env  # noqa: E402

@@ -18,13 +18,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from paths import REPOSITORY
+from runs import MAZE_TINY as TINY
+from runs import RUN_OUTPUTS, ExperimentRun
 
 import envs_jax.maze as maze
 from experiments import maze as experiment
 from experiments.harness import checkpointing, config_layers, progress, reporting
 from experiments.maze import training  # where run looks build_trainer up (the patch goes there)
-from runs import MAZE_TINY as TINY
-from runs import RUN_OUTPUTS, ExperimentRun
 from tart_jax import evaluate as evaluation
 from tart_jax import ppo
 
