@@ -10,7 +10,7 @@
   inner loop). Every program is cached (no minimum compile time or size): most of the suite's programs are small;
 - an account of XLA's work at the end of the run (compiles, their seconds, cache hits and the seconds they saved,
   from jax.monitoring), so a CI log shows whether the cache works; TART_TEST_COMPILE_REPORT=FILE also writes it
-  per test as JSON (where a test's time goes: compiling or running);
+  per test as JSON (where a test's time goes: compiling or running), each background child's to FILE.<pid>;
 - the tiers' honesty: a test whose name says it learns or solves something, or names a probe, must carry the
   `learning` marker, and a test that needs one of the session's end-to-end runs the `e2e` marker, so the inner
   loop `-m "not learning and not e2e"` never trains a learning test or an end-to-end run by accident;
@@ -22,10 +22,19 @@ import json
 import os
 import re
 import shutil
+import sys
 import tempfile
 from pathlib import Path
 
 import pytest
+
+# Bytecode is cached even where PYTHONDONTWRITEBYTECODE is set (this development machine sets it): the session starts
+# a hundred and more Python processes (the background children, the experiment runs, the pool's spawned workers, the
+# Ray workers, the commands' --help), and without the .pyc files each one compiled the sources of every module it
+# imports anew: ~7 CPU-s for an experiment command's imports (jax, flax, optax, matplotlib, ...), 12 s -> 5 s to
+# import them once the first process had written them.
+sys.dont_write_bytecode = False
+os.environ.pop("PYTHONDONTWRITEBYTECODE", None)
 
 if "XLA_FLAGS" not in os.environ:
     from experiments import default_xla_flags
@@ -82,6 +91,8 @@ def pytest_terminal_summary(terminalreporter):
         f"{total['cache_hits']} persistent-cache hits saved {total['saved_s']:.0f} s of compiling"
     )
     if path := os.environ.get("TART_TEST_COMPILE_REPORT"):
+        if background_tests.in_child():  # each background child its own file beside the session's
+            path = f"{path}.{os.getpid()}"
         with open(path, "w") as file:
             json.dump({test: dict(counts) for test, counts in _ACCOUNT.items()}, file, indent=1)
 

@@ -69,6 +69,7 @@ BANDIT_OVERRIDES = {
 # the scenario's schedule: a 2-step warm-up, a VAE step every 3rd learning step, the actor every 2nd
 PRETRAIN, VAE_EVERY, DELAY, UPDATES, ROWS = 2, 3, 2, 6, 256
 HYAR_PASSES = 4  # of the 6: HyAR's probe spreads most (a seed can keep a wrong option in one context)
+ALONE_STEPS = 1600  # `learned` without the learning test: one chunk of offpolicy_helpers.TINY_TRAIN
 MASKS = np.array([[True, True, True], [True, True, False], [False, True, False], [True, False, True]])
 
 
@@ -83,12 +84,13 @@ def learned_seeds():
 @pytest.fixture(scope="module")
 def learned(request):
     """Seed 0's trained state: from the learning test's six seeds when that test runs too, else seed 0 trained alone
-    (the inner loop, `-m "not learning"`, trains no learning run; the checks below read the state's structure and
-    recompute from it, whatever its numbers)."""
+    for ALONE_STEPS env steps (the inner loop, `-m "not learning"`, trains no learning run; the checks below read the
+    state's structure and recompute from it, whatever its numbers, so one chunk does, not the learning test's
+    three: past learning_starts and the VAE's pre-training, 1,600 transitions in the replay)."""
     if any(item.originalname == "test_hyar_solves_the_hybrid_bandit" for item in request.session.items):
         return {"state": jax.tree.map(lambda x: x[0], request.getfixturevalue("learned_seeds")["state"])}
     env, params = probes.make_hybrid_bandit(decoy_value=1.0)
-    alone = train_and_evaluate_seeds("hyar", env, params, 4000, (0,), offpolicy_overrides=BANDIT_OVERRIDES)
+    alone = train_and_evaluate_seeds("hyar", env, params, ALONE_STEPS, (0,), offpolicy_overrides=BANDIT_OVERRIDES)
     return {"state": jax.tree.map(lambda x: x[0], alone["state"])}
 
 
