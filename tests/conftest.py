@@ -29,10 +29,10 @@ from pathlib import Path
 import pytest
 
 # Bytecode is cached even where PYTHONDONTWRITEBYTECODE is set (this development machine sets it): the session starts
-# a hundred and more Python processes (the background children, the experiment runs, the pool's spawned workers, the
-# Ray workers, the commands' --help), and without the .pyc files each one compiled the sources of every module it
-# imports anew: ~7 CPU-s for an experiment command's imports (jax, flax, optax, matplotlib, ...), 12 s -> 5 s to
-# import them once the first process had written them.
+# 65 or more Python processes (the background children, the experiment runs, the pool's spawned workers, the Ray
+# workers, the commands' --help), and without the .pyc files each one compiled the sources of every module it
+# imports anew: an experiment command's imports (jax, flax, optax, matplotlib, ...) took 11.7 s, 4.3-5.2 s once the
+# first process had written them; .ci/run 2491 s -> 2165 s (docs/testing.md).
 sys.dont_write_bytecode = False
 os.environ.pop("PYTHONDONTWRITEBYTECODE", None)
 
