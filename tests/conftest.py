@@ -32,7 +32,7 @@ import pytest
 # 65 or more Python processes (the background children, the experiment runs, the pool's spawned workers, the Ray
 # workers, the commands' --help), and without the .pyc files each one compiled the sources of every module it
 # imports anew: an experiment command's imports (jax, flax, optax, matplotlib, ...) took 11.7 s, 4.3-5.2 s once the
-# first process had written them; .ci/run 2491 s -> 2165 s (docs/testing.md).
+# first process had written them (docs/testing.md: why the suite's own wall times cannot size it).
 sys.dont_write_bytecode = False
 os.environ.pop("PYTHONDONTWRITEBYTECODE", None)
 

@@ -69,7 +69,8 @@ BANDIT_OVERRIDES = {
 # the scenario's schedule: a 2-step warm-up, a VAE step every 3rd learning step, the actor every 2nd
 PRETRAIN, VAE_EVERY, DELAY, UPDATES, ROWS = 2, 3, 2, 6, 256
 HYAR_PASSES = 4  # of the 6: HyAR's probe spreads most (a seed can keep a wrong option in one context)
-ALONE_STEPS = 1600  # `learned` without the learning test: one chunk of offpolicy_helpers.TINY_TRAIN
+# `learned` without the learning test: one chunk of offpolicy_helpers.TINY_TRAIN (1,600 env steps)
+ALONE_STEPS = TINY_TRAIN["num_envs"] * TINY_TRAIN["rollout_steps"] * TINY_TRAIN["updates_per_chunk"]
 MASKS = np.array([[True, True, True], [True, True, False], [False, True, False], [True, False, True]])
 
 
