@@ -10,20 +10,23 @@
   inner loop). Every program is cached (no minimum compile time or size): most of the suite's programs are small;
 - an account of XLA's work at the end of the run (compiles, their seconds, cache hits and the seconds they saved,
   from jax.monitoring), so a CI log shows whether the cache works; TART_TEST_COMPILE_REPORT=FILE also writes it
-  per test as JSON (where a test's time goes: compiling or running), each background child's to FILE.<pid>;
+  per test as JSON (where a test's time goes: compiling or running, and its CPU seconds), each background child's
+  to FILE.<pid>;
 - the tiers' honesty: a test whose name says it learns or solves something, or names a probe, must carry the
   `learning` marker, and a test that needs one of the session's end-to-end runs the `e2e` marker, so the inner
   loop `-m "not learning and not e2e"` never trains a learning test or an end-to-end run by accident;
-- the session's end-to-end runs as fixtures (helpers/runs.py).
+- the session's end-to-end runs as fixtures (helpers/session_runs.py).
 """
 
 import collections
 import json
 import os
 import re
+import resource
 import shutil
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 import pytest
@@ -50,8 +53,8 @@ if _KEPT_CACHE != "off":  # "off": no persistent cache at all (to measure what i
 
 import background_tests  # noqa: E402
 import jax  # noqa: E402 (after the environment above: JAX reads it at import)
-import runs  # noqa: E402
-from runs import (  # noqa: E402, F401 (the session's fixtures)
+import session_runs  # noqa: E402
+from session_runs import (  # noqa: E402, F401 (the session's fixtures)
     aircombat_algo_runs,
     aircombat_tiny_run,
     maze_offpolicy_runs,
@@ -60,7 +63,8 @@ from runs import (  # noqa: E402, F401 (the session's fixtures)
     sweep_smoke,
 )
 
-# the XLA account: per test id, {compiles, compile_s, cache_hits, saved_s} (compile_s includes a hit's cache read)
+# the XLA account: per test id, {compiles, compile_s, cache_hits, saved_s, cpu_s, child_cpu_s} (compile_s includes a
+# hit's cache read)
 _ACCOUNT: dict[str, collections.Counter] = collections.defaultdict(collections.Counter)
 _CURRENT = ["(collection)"]
 
@@ -78,9 +82,15 @@ jax.monitoring.register_event_duration_secs_listener(_on_duration)
 @pytest.hookimpl(wrapper=True)
 def pytest_runtest_protocol(item, nextitem):
     _CURRENT[0] = item.nodeid  # fixtures' compiles count to the first test that needs them
+    cpu, children = time.process_time(), resource.getrusage(resource.RUSAGE_CHILDREN)
     try:
         return (yield)
     finally:
+        # CPU seconds, every thread of this process (XLA compiles on its own threads) and the subprocesses the test
+        # waited for (an experiment command, a pool's workers; a background child counts to the test that logs it)
+        after = resource.getrusage(resource.RUSAGE_CHILDREN)
+        child_s = after.ru_utime + after.ru_stime - children.ru_utime - children.ru_stime
+        _ACCOUNT[item.nodeid].update(cpu_s=time.process_time() - cpu, child_cpu_s=child_s)
         _CURRENT[0] = "(between tests)"
 
 
@@ -102,7 +112,8 @@ def pytest_terminal_summary(terminalreporter):
 LEARNING_WORDS = re.compile(r"(?:^|_)(?:learn|learns|learning|solve|solves|probe|probes)(?:_|$)")
 
 
-# the session's end-to-end runs (helpers/runs.py): a test that needs one, directly or through another fixture, is e2e
+# the session's end-to-end runs (helpers/session_runs.py): a test that needs one, directly or through another fixture,
+# is e2e
 E2E_FIXTURES = {
     "maze_tart_run",
     "maze_one_device_run",
@@ -136,21 +147,21 @@ _SESSION_RUNS: list[str] = []  # the directory of the runs started in the backgr
 
 
 def pytest_collection_finish(session):
-    """Start the subprocess runs the selected tests need in the background (helpers/runs.py), then queue the tests
-    that run beside it (helpers/background_tests.py), longest first."""
+    """Start the subprocess runs the selected tests need in the background (helpers/session_runs.py), then queue the
+    tests that run beside it (helpers/background_tests.py), longest first."""
     if session.config.option.collectonly or not session.items:
         return
     marked = background_tests.marked()
     foreground = [item for item in session.items if item not in marked]
     needed = set().union(*(getattr(item, "fixturenames", ()) for item in foreground))
-    if needed & set(runs.background_runs()) or marked:
+    if needed & set(session_runs.background_runs()) or marked:
         _SESSION_RUNS.append(tempfile.mkdtemp(prefix="tart-jax-test-runs-"))
-        runs.start_background(needed, Path(_SESSION_RUNS[0]))
+        session_runs.start_background(needed, Path(_SESSION_RUNS[0]))
         background_tests.start(marked, Path(_SESSION_RUNS[0]))
 
 
 def pytest_unconfigure(config):
-    runs.stop_background()
+    session_runs.stop_background()
     background_tests.stop()
     for directory in [_SESSION_CACHE, *_SESSION_RUNS]:
         if directory is not None:

@@ -11,8 +11,8 @@ import pytest
 
 pytest.importorskip("jsbsim")
 
-from runs import AIRCOMBAT_ALGOS, RUN_OUTPUTS  # noqa: E402
-from runs import AIRCOMBAT_TINY as TINY  # noqa: E402
+from session_runs import AIRCOMBAT_ALGOS, RUN_OUTPUTS  # noqa: E402
+from session_runs import AIRCOMBAT_TINY as TINY  # noqa: E402
 
 from experiments import aircombat as experiment  # noqa: E402
 from experiments.aircombat import training  # noqa: E402 (where run looks up what the tests patch)

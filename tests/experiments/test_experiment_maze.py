@@ -1,7 +1,7 @@
 """The maze experiment entry point: the CLI end to end with the tiny preset, --resume, bad input, the NaN
 guard, and the seeds' curves on one and on two (forced host) devices.
 
-The uninterrupted reference is the session's `maze_tart_run` (helpers/runs.py); the subprocesses share the
+The uninterrupted reference is the session's `maze_tart_run` (helpers/session_runs.py); the subprocesses share the
 session's persistent XLA compilation cache (conftest.py), so only the first run of each graph compiles; the runs
 still execute every step.
 """
@@ -18,8 +18,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from paths import REPOSITORY
-from runs import MAZE_TINY as TINY
-from runs import RUN_OUTPUTS, ExperimentRun
+from session_runs import MAZE_TINY as TINY
+from session_runs import RUN_OUTPUTS, ExperimentRun
 
 import envs_jax.maze as maze
 from experiments import maze as experiment

@@ -4,7 +4,7 @@ Why: the suite's pytest process keeps about one of the CI machine's two cores bu
 and most tests compile more than they run), so the other core idles for much of a run. The modules with the long
 tests (the learning tests, the trainer's structure tests, the host driver, the sweep) are marked `background`: when
 collection ends, conftest.py starts one child pytest per module (its fixtures built once there), CHILDREN at a
-time, at niceness NICENESS, so that the foreground tests and the session's background runs (helpers/runs.py),
+time, at niceness NICENESS, so that the foreground tests and the session's background runs (helpers/session_runs.py),
 which foreground tests wait for, keep their share. This session runs the background tests last, after every
 foreground test: it waits for each one's child and logs the child's reports as its own (pass, fail with the
 child's traceback, skip; the durations the child measured). A background test is the same test, run by pytest

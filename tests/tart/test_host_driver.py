@@ -17,7 +17,7 @@ from tart_jax.config import config_for
 from tart_jax.host_driver import make_host_train, make_offpolicy_host_train
 
 pytestmark = [pytest.mark.timeout(600), pytest.mark.background(seconds=149)]
-SMALL = dict(num_envs=16, rollout_steps=8, updates_per_chunk=4, num_epochs=2, num_minibatches=2, warmup_updates=1)
+TWO_SEEDS = dict(num_envs=8, rollout_steps=8, updates_per_chunk=2, num_epochs=2, num_minibatches=2, warmup_updates=1)
 
 
 def test_host_driver_on_the_maze_gives_the_device_driver_metrics():
@@ -46,31 +46,34 @@ def test_host_driver_on_the_maze_gives_the_device_driver_metrics():
 
 
 def test_a_restarted_env_is_cut_as_a_truncation_and_a_wrong_batch_is_named():
+    # the next test's settings (2 seeds x 8 envs in one host env of 16): its jitted pieces are the same programs,
+    # compiled once for both (the session's cache)
     env, params = maze.make("easy")
-    config = config_for("hppo", num_envs=4, rollout_steps=4, updates_per_chunk=1, num_epochs=1, num_minibatches=1)
-    with pytest.raises(ValueError, match=r"the host env has 8 envs, the learner needs 4 \(config.num_envs is 4\)"):
-        make_host_train(config, JaxEnvOnHost(env, params, 8))
-    with pytest.raises(ValueError, match="the learner needs 12 = 3 seeds x 4"):
-        make_host_train(config, JaxEnvOnHost(env, params, 8), num_seeds=3)
+    config = config_for("hppo", **TWO_SEEDS)
+    with pytest.raises(ValueError, match=r"the host env has 4 envs, the learner needs 8 \(config.num_envs is 8\)"):
+        make_host_train(config, JaxEnvOnHost(env, params, 4))
+    with pytest.raises(ValueError, match="the learner needs 24 = 3 seeds x 8"):
+        make_host_train(config, JaxEnvOnHost(env, params, 16), num_seeds=3)
 
     class Restarting(JaxEnvOnHost):
         def step(self, key, action):
             obs, reward, terminated, truncated, info = super().step(key, action)
-            return obs, reward, terminated, truncated, info | {"restarted": np.array([True, False, False, False])}
+            return obs, reward, terminated, truncated, info | {"restarted": np.arange(16) == 0}
 
-    init, update, *_ = make_host_train(config, Restarting(env, params, 4))
-    learner, carry = init(jax.random.PRNGKey(0))
+    init, update, *_ = make_host_train(config, Restarting(env, params, 16), num_seeds=2)
+    learner, carry = init(seed_keys((3, 5)))
     learner, carry, metrics = update(learner, carry)
-    assert np.asarray(carry.episode_start).tolist() == [True, False, False, False]
-    assert float(metrics["episodes"]) >= config.rollout_steps  # env 0 ended every step
-    assert int(learner.update) == 1 and np.isfinite(float(metrics["loss_total"]))
+    starts = np.asarray(carry.episode_start)  # (seeds, envs): host row 0 is seed 0's env 0
+    assert starts[0, 0] and not starts[0, 1:].any() and not starts[1].any()
+    assert float(metrics["episodes"][0]) >= config.rollout_steps  # env 0 of seed 0 ended every step
+    assert np.asarray(learner.update).tolist() == [1, 1] and np.isfinite(np.asarray(metrics["loss_total"])).all()
     assert isinstance(learner, ppo.Learner)
 
 
 def test_seeds_share_one_host_env_and_each_gets_its_device_run():
     # S = 2 seeds x B = 8 envs in one host env of 16: seed s's rows are its own device run's (seeds 3 and 5)
     env, params = maze.make("easy")
-    config = config_for("hppo", **(SMALL | dict(num_envs=8, updates_per_chunk=2)))
+    config = config_for("hppo", **TWO_SEEDS)
     seeds = (3, 5)
     _, device_metrics = train_seeds(env, params, config, seeds)
     init, update, resume, _ = make_host_train(config, JaxEnvOnHost(env, params, 16), num_seeds=2)
