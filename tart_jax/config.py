@@ -24,6 +24,8 @@ import math
 ALGORITHMS = ("tart", "tart-no-nce", "tart-no-vq", "hppo", "tart-no-rep")
 TORSOS = ("mlp", "gru")
 HARD_NEGATIVES = ("none", "reversed")
+ENTROPY_STEPS = ("all", "choice")
+ADVANTAGE_NORMS = ("minibatch", "batch")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -44,6 +46,12 @@ class TrainConfig:
     value_coef: float = 0.5  # weight of the two value losses
     entropy_coef_discrete: float = 0.01  # entropy bonus of pi_d
     entropy_coef_continuous: float = 0.001  # entropy bonus of pi_c (its Gaussian's closed form)
+    # the steps pi_d's entropy bonus is averaged over: "all", or "choice", those whose mask allows >= 2 options (our
+    # addition: where most steps offer one option, as the air combat's 2-9 %, the mean over all steps dilutes the bonus)
+    entropy_steps_discrete: str = "all"
+    # where the PPO advantages are standardised: over each "minibatch" (the usual PPO recipe) or the whole "batch"
+    # (our addition: a rare large return, a kill, is then not magnified by a minibatch that happens to lack others)
+    advantage_norm: str = "minibatch"
     # --- networks
     channels: int = 8  # conv channels of phi (the paper preset uses Learn-to-Follow's 64)
     num_blocks: int = 0  # residual blocks of phi (XLA:CPU runs 16-channel block gradients ~10x slower in scans)
@@ -162,6 +170,9 @@ class TrainConfig:
             raise ValueError(
                 "nce_hard_negatives='reversed' needs history_len >= 2 (a window of one action has no order)"
             )
+        for name, allowed in (("entropy_steps_discrete", ENTROPY_STEPS), ("advantage_norm", ADVANTAGE_NORMS)):
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"{name} must be one of {list(allowed)}, got {getattr(self, name)!r}")
         if self.torso not in TORSOS:
             raise ValueError(f"torso must be one of {list(TORSOS)}, got {self.torso!r}")
         if self.torso == "gru" and self.rollout_steps % self.gru_chunk_len:

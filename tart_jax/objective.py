@@ -15,8 +15,13 @@ from tart_jax.config import TrainConfig
 from tart_jax.trainer_state import Transition
 
 
-def _normalize(advantages: jax.Array) -> jax.Array:
+def normalize(advantages: jax.Array) -> jax.Array:
     return (advantages - advantages.mean()) / (advantages.std() + 1e-8)
+
+
+def masked_mean(values: jax.Array, where: jax.Array) -> jax.Array:
+    """The mean of `values` over the entries `where` is True (0 where none is)."""
+    return jnp.sum(values * where) / jnp.maximum(jnp.sum(where), 1)
 
 
 def make_loss_fn(config: TrainConfig, agent: tart.Agent, terms: tuple[str, ...] = ("rl", "nce", "vq")):
@@ -28,30 +33,37 @@ def make_loss_fn(config: TrainConfig, agent: tart.Agent, terms: tuple[str, ...] 
     "done_ext" (K - 1 + T, Bm). rl_weight () scales L_RL (0 in the warm-up stage).
     """
     k = config.history_len
+    # "batch": ppo.advantages standardised them over the whole rollout already
+    standardize = normalize if config.advantage_norm == "minibatch" else (lambda advantages: advantages)
 
     def rl_loss(params, z: jax.Array, batch: dict):
         """L_RL: the two clipped PPO terms, the two value losses and the entropy bonuses (Sec. III-D)."""
         transition: Transition = batch["transition"]
         z = tart.torso_sequence(agent, params, z, transition.torso_state, transition.episode_start)
         logits = agent.apply(params, z, method=tart.Agent.discrete_logits)
-        discrete = distributions.masked_categorical(logits, observations.action_mask(agent.spec, transition.obs))
+        mask = observations.action_mask(agent.spec, transition.obs)
+        discrete = distributions.masked_categorical(logits, mask)
         continuous = tart.continuous_policy(agent, params, z, transition.option, transition.code)
         value_d, value_c = agent.apply(params, z, transition.option, transition.code, method=tart.Agent.values)
         loss_d, aux_d = losses.ppo_policy_loss(
             discrete.log_prob(transition.option),
             transition.log_prob_d,
-            _normalize(batch["advantages_d"]),
+            standardize(batch["advantages_d"]),
             config.clip_eps,
         )
         loss_c, aux_c = losses.ppo_policy_loss(
             continuous.log_prob_pre_tanh(transition.pre_tanh),
             transition.log_prob_c,
-            _normalize(batch["advantages_c"]),
+            standardize(batch["advantages_c"]),
             config.clip_eps,
         )
         loss_v = losses.value_loss(value_d, transition.value_d, batch["returns_d"], config.clip_eps)
         loss_v = loss_v + losses.value_loss(value_c, transition.value_c, batch["returns_c"], config.clip_eps)
-        entropy_d, entropy_c = discrete.entropy().mean(), continuous.base_entropy().mean()
+        if config.entropy_steps_discrete == "choice":  # only where pi_d has a choice to keep open
+            entropy_d = masked_mean(discrete.entropy(), mask.sum(-1) >= 2)
+        else:
+            entropy_d = discrete.entropy().mean()
+        entropy_c = continuous.base_entropy().mean()
         loss_rl = loss_d + loss_c + config.value_coef * loss_v
         loss_rl = loss_rl - config.entropy_coef_discrete * entropy_d - config.entropy_coef_continuous * entropy_c
         metrics = {

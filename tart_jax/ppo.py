@@ -166,6 +166,8 @@ def advantages(config: TrainConfig, carry: RolloutCarry, trajectory: Transition)
 
     advantages_d, returns_d = gae(trajectory.value_d, trajectory.next_value_d)
     advantages_c, returns_c = gae(trajectory.value_c, continuous_next_values(trajectory))
+    if config.advantage_norm == "batch":  # else each minibatch's own (objective.make_loss_fn)
+        advantages_d, advantages_c = objective.normalize(advantages_d), objective.normalize(advantages_c)
     data = {
         "transition": trajectory,
         "advantages_d": advantages_d,
