@@ -36,6 +36,14 @@ import orbax.checkpoint as ocp
 
 MAX_TO_KEEP = 2  # the latest checkpoint and the one before it
 INTEGRITY, IDENTITY = "integrity", "identity"
+# config fields added after runs were saved, each with the value that computes what those runs computed: a saved
+# config or checkpoint identity without one is read with it, so a run from before the field still resumes
+ADDED_FIELDS = {"train.entropy_steps_discrete": "all", "train.advantage_norm": "minibatch"}
+
+
+def with_added_fields(saved: dict, wanted: dict) -> dict:
+    """`saved` with the ADDED_FIELDS it lacks that `wanted` has, at the values the older runs computed with."""
+    return {**{key: value for key, value in ADDED_FIELDS.items() if key in wanted}, **saved}
 
 
 class CorruptCheckpointError(ValueError):
@@ -180,8 +188,8 @@ class Checkpointer:
             )
         stored = restored.pop(IDENTITY, None)
         if stored is not None and self._identity_json is not None:
-            saved = json.loads(np.asarray(stored["json"], np.uint8).tobytes().decode())
             wanted = json.loads(self._identity_json)
+            saved = with_added_fields(json.loads(np.asarray(stored["json"], np.uint8).tobytes().decode()), wanted)
             differing = sorted(key for key in set(saved) | set(wanted) if saved.get(key) != wanted.get(key))
             if differing:
                 shown = "; ".join(f"{key}: saved {saved.get(key)!r}, now {wanted.get(key)!r}" for key in differing[:5])

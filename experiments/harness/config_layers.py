@@ -332,6 +332,7 @@ def check_run_dir(config, run_dir: Path, resumable_fields: tuple[str, ...]) -> N
         for section in SECTIONS:
             saved |= {f"{section}.{key}": value for key, value in saved.pop(section, {}).items()}
         requested = flat_config(config)
+        saved = checkpointing.with_added_fields(saved, requested)
         differing = [
             f"{key}: saved {saved.get(key)!r}, requested {requested.get(key)!r}"
             for key in sorted(set(saved) | set(requested))

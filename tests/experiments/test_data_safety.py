@@ -12,7 +12,9 @@ import pytest
 
 from experiments import maze as experiment
 from experiments.harness import checkpointing, reporting
+from experiments.harness.config_layers import ConfigError
 from experiments.harness.progress import restore_best_params
+from experiments.maze import config as maze_config
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -224,3 +226,33 @@ def test_a_checkpoint_of_another_run_is_refused_and_left_in_place(tmp_path):
     assert (directory / "1").is_dir() and not (tmp_path / "checkpoints.unrestorable").exists()
     assert int(checkpointing.Checkpointer(directory, tart).restore(1)["chunk"]) == 1  # its own run restores it
     assert int(checkpointing.Checkpointer(directory).restore(1)["chunk"]) == 1  # so does a reader that checks nothing
+
+
+def test_a_run_saved_before_a_config_field_was_added_still_resumes(tmp_path):
+    """checkpointing.ADDED_FIELDS: a config.json and a checkpoint identity without a field added since (here the
+    trainer's entropy_steps_discrete and advantage_norm) read as the value that run computed with, so --resume
+    continues it; a saved value that differs is still named."""
+    run_dir = tmp_path / "t"
+    save_two(run_dir / "checkpoints")
+    config = experiment.resolve(experiment.preset_config("tiny", seeds=1, out_dir=str(tmp_path), name="t"))
+    saved = dataclasses.asdict(config)
+    for key in checkpointing.ADDED_FIELDS:
+        section, field = key.split(".")
+        del saved[section][field]
+    reporting.write_json(saved, run_dir / "config.json")
+    resumed = dataclasses.replace(config, resume=True)
+    maze_config.check_run_dir(resumed, run_dir)  # no error: the run computed with the fields' older values
+    changed = dataclasses.replace(resumed, train=dataclasses.replace(config.train, advantage_norm="batch"))
+    with pytest.raises(ConfigError, match="train.advantage_norm: saved 'minibatch', requested 'batch'"):
+        maze_config.check_run_dir(changed, run_dir)
+    # the checkpoints' own identity: one stored without the fields restores for the run that has them at those values
+    directory = tmp_path / "checkpoints"
+    old = {"experiment": "ExperimentConfig", "algo": "tart", "train.gamma": 0.99}
+    writer = checkpointing.Checkpointer(directory, old)
+    writer.save(1, {"chunk": np.asarray(1)})
+    writer.close()
+    now = {**old, **checkpointing.ADDED_FIELDS}
+    assert int(checkpointing.Checkpointer(directory, now).restore(1)["chunk"]) == 1
+    other = checkpointing.Checkpointer(directory, {**now, "train.advantage_norm": "batch"})
+    with pytest.raises(checkpointing.RunMismatchError, match="train.advantage_norm: saved 'minibatch', now 'batch'"):
+        other.restore(1)
