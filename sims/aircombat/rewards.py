@@ -26,7 +26,10 @@ class RewardConfig:
     kill_reward: float = 10.0
     shot_down_penalty: float = 10.0
     crash_penalty: float = 10.0  # altitude floor, overload, collision or a non-finite state
-    missile_cost: float = 0.5
+    # paper: "penalties ... for each missile or countermeasure used to encourage efficiency". 0.02 (ours, 1/500 of a
+    # kill): at 0.5 and at 0.1 TART stopped firing on Easy within ~60k env steps though locks were held on 40-50 %
+    # of the steps (test success 0); at 0.02 and at 0 it kept firing (docs/aircombat.md, "The shot cost")
+    missile_cost: float = 0.02
     countermeasure_cost: float = 0.2
     tail_chase_weight: float = 2.0
     desired_range_m: float = 900.0  # the gun envelope's outer edge

@@ -239,7 +239,9 @@ def test_tart_learns_to_win_faster_than_the_untrained_policy_on_a_short_easy_clo
     EPYC, 2026-12-21: untrained 0.609 0.797, trained 0.859 0.812 (mean +0.133). easy-close is nearly solved by
     chance, so the margin asked is small (0.03); the calibrated Easy needs a longer run than CI has (issue 30).
     Validation on 32 episodes per seed instead of 64 (it only picks the better of the two checkpoints; the test's 64
-    measure it; issue 28), 2026-12-21: untrained 0.609 0.797, trained 0.906 0.828 (mean +0.164), 181 s alone."""
+    measure it; issue 28), 2026-12-21: untrained 0.609 0.797, trained 0.906 0.828 (mean +0.164), 181 s alone. With
+    the shot cost 0.02 instead of 0.5 (issue 30), 2026-12-22: untrained 0.609 0.797, trained 0.891 0.859 (mean
+    +0.172), 128 s alone."""
     config = preset_config(
         "tiny",
         scenario="easy-close",
