@@ -162,19 +162,19 @@ class TrainConfig:
             raise ValueError("use_nce and use_vq need use_representation=True (H-PPO has no representation)")
         if self.use_representation and not self.condition_on_option:
             raise ValueError("condition_on_option=False needs use_representation=False (TART's pi_c reads a_d)")
-        if self.nce_hard_negatives not in HARD_NEGATIVES:
-            raise ValueError(
-                f"nce_hard_negatives must be one of {list(HARD_NEGATIVES)}, got {self.nce_hard_negatives!r}"
-            )
+        choices = {
+            "nce_hard_negatives": HARD_NEGATIVES,
+            "entropy_steps_discrete": ENTROPY_STEPS,
+            "advantage_norm": ADVANTAGE_NORMS,
+            "torso": TORSOS,
+        }
+        for name, allowed in choices.items():
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"{name} must be one of {list(allowed)}, got {getattr(self, name)!r}")
         if self.nce_hard_negatives != "none" and self.history_len < 2:
             raise ValueError(
                 "nce_hard_negatives='reversed' needs history_len >= 2 (a window of one action has no order)"
             )
-        for name, allowed in (("entropy_steps_discrete", ENTROPY_STEPS), ("advantage_norm", ADVANTAGE_NORMS)):
-            if getattr(self, name) not in allowed:
-                raise ValueError(f"{name} must be one of {list(allowed)}, got {getattr(self, name)!r}")
-        if self.torso not in TORSOS:
-            raise ValueError(f"torso must be one of {list(TORSOS)}, got {self.torso!r}")
         if self.torso == "gru" and self.rollout_steps % self.gru_chunk_len:
             raise ValueError(
                 f"rollout_steps = {self.rollout_steps} is not divisible by gru_chunk_len = {self.gru_chunk_len} "

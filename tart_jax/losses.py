@@ -14,7 +14,7 @@ import jax.numpy as jnp
 _MASKED_LOGIT = -1e30
 
 
-def _masked_mean(x: jax.Array, mask: jax.Array) -> jax.Array:
+def masked_mean(x: jax.Array, mask: jax.Array) -> jax.Array:
     """Mean of `x` over entries where `mask` is nonzero; 0 when the mask is empty. Same shapes, scalar out."""
     mask = mask.astype(jnp.float32)
     return jnp.sum(x * mask) / jnp.maximum(jnp.sum(mask), 1.0)
@@ -87,10 +87,10 @@ def ppo_policy_loss(
     log_ratio = log_prob - old_log_prob
     ratio = jnp.exp(log_ratio)
     surrogate = jnp.minimum(ratio * advantages, jnp.clip(ratio, 1.0 - clip_eps, 1.0 + clip_eps) * advantages)
-    loss = -_masked_mean(surrogate, mask)
+    loss = -masked_mean(surrogate, mask)
     aux = {
-        "clip_fraction": _masked_mean((jnp.abs(ratio - 1.0) > clip_eps).astype(jnp.float32), mask),
-        "approx_kl": _masked_mean((ratio - 1.0) - log_ratio, mask),
+        "clip_fraction": masked_mean((jnp.abs(ratio - 1.0) > clip_eps).astype(jnp.float32), mask),
+        "approx_kl": masked_mean((ratio - 1.0) - log_ratio, mask),
     }
     return loss, aux
 
@@ -121,7 +121,7 @@ def value_loss(
     if clip_eps is not None:
         clipped_values = old_values + jnp.clip(values - old_values, -clip_eps, clip_eps)
         squared_error = jnp.maximum(squared_error, jnp.square(clipped_values - returns))
-    return 0.5 * _masked_mean(squared_error, mask)
+    return 0.5 * masked_mean(squared_error, mask)
 
 
 def bilinear_similarity(x: jax.Array, y: jax.Array, w: jax.Array, temperature: float | jax.Array) -> jax.Array:
@@ -195,10 +195,10 @@ def info_nce(
     best = jnp.argmax(jnp.where(valid_pairs, logits, -jnp.inf), axis=1)  # (N,)
     best_is_positive = jnp.take_along_axis(positive_pairs, best[:, None], axis=1)[:, 0]  # (N,)
     aux = {
-        "nce_accuracy": _masked_mean(best_is_positive.astype(jnp.float32), counted),
+        "nce_accuracy": masked_mean(best_is_positive.astype(jnp.float32), counted),
         "num_valid": jnp.sum(counted.astype(jnp.int32)),
     }
-    return _masked_mean(per_anchor, counted), aux
+    return masked_mean(per_anchor, counted), aux
 
 
 def vq_assign(h: jax.Array, codebook: jax.Array) -> tuple[jax.Array, jax.Array]:

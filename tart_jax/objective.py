@@ -19,11 +19,6 @@ def normalize(advantages: jax.Array) -> jax.Array:
     return (advantages - advantages.mean()) / (advantages.std() + 1e-8)
 
 
-def masked_mean(values: jax.Array, where: jax.Array) -> jax.Array:
-    """The mean of `values` over the entries `where` is True (0 where none is)."""
-    return jnp.sum(values * where) / jnp.maximum(jnp.sum(where), 1)
-
-
 def make_loss_fn(config: TrainConfig, agent: tart.Agent, terms: tuple[str, ...] = ("rl", "nce", "vq")):
     """loss_fn(params, batch, rl_weight, key) -> (loss, (metrics, restart)): Eq. (10) on one minibatch.
 
@@ -60,7 +55,7 @@ def make_loss_fn(config: TrainConfig, agent: tart.Agent, terms: tuple[str, ...] 
         loss_v = losses.value_loss(value_d, transition.value_d, batch["returns_d"], config.clip_eps)
         loss_v = loss_v + losses.value_loss(value_c, transition.value_c, batch["returns_c"], config.clip_eps)
         if config.entropy_steps_discrete == "choice":  # only where pi_d has a choice to keep open
-            entropy_d = masked_mean(discrete.entropy(), mask.sum(-1) >= 2)
+            entropy_d = losses.masked_mean(discrete.entropy(), mask.sum(-1) >= 2)
         else:
             entropy_d = discrete.entropy().mean()
         entropy_c = continuous.base_entropy().mean()
